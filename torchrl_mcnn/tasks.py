@@ -1,0 +1,171 @@
+"""Task registry: environment ids, D4RL horizons and reference scores.
+
+This module is a leaf: it imports nothing from the rest of the package, so the data,
+evaluation and recipe layers can all share one source of truth.
+
+The Adroit reference scores are D4RL's (see ``../shared/data/hand_dapg/README.md``). The
+normalized score is ``100 * (R - ref_min) / (ref_max - ref_min)``.
+
+Examples:
+    >>> from torchrl_mcnn.tasks import get_task, normalized_score
+    >>> task = get_task("door-human")
+    >>> task.env_id, task.horizon
+    ('AdroitHandDoor-v1', 200)
+    >>> round(normalized_score("door-human", 2880.5693087298737), 6)
+    100.0
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+__all__ = [
+    "TaskSpec",
+    "TASKS",
+    "ADROIT_REF_SCORES",
+    "get_task",
+    "normalized_score",
+    "shared_data_dir",
+    "SHARED_DATA_ENV_VAR",
+]
+
+SHARED_DATA_ENV_VAR = "TORCHRL_MCNN_SHARED_DATA"
+
+#: D4RL reference returns for Adroit (min = random policy, max = expert).
+ADROIT_REF_SCORES: dict[str, tuple[float, float]] = {
+    "pen": (96.262799, 3076.8331017826877),
+    "door": (-56.512833, 2880.5693087298737),
+    "hammer": (-274.856578, 12794.134825156867),
+    "relocate": (-6.425911, 4233.877797728884),
+}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static description of a task.
+
+    Attributes:
+        name: the project's task name, e.g. ``"door-human"``.
+        env_id: the gymnasium id used for evaluation.
+        horizon: the episode length D4RL's reference scores assume.
+        family: ``"adroit"`` or ``"pointmaze"``.
+        dataset_id: the local Minari dataset id the project builds for this task.
+        ref_min_score: return of a random policy (None where it is measured at build time).
+        ref_max_score: return of the expert (None where it is measured at build time).
+        success_steps: for Adroit, the number of steps with ``goal_achieved`` that count as a success.
+        env_kwargs: extra keyword arguments for ``gymnasium.make`` at evaluation.
+    """
+
+    name: str
+    env_id: str
+    horizon: int
+    family: Literal["adroit", "pointmaze"]
+    dataset_id: str
+    ref_min_score: float | None = None
+    ref_max_score: float | None = None
+    success_steps: int | None = None
+    env_kwargs: dict = field(default_factory=dict)
+
+
+def _adroit(name: str, env: str, horizon: int, success_steps: int) -> TaskSpec:
+    kind, quality = name.split("-")
+    lo, hi = ADROIT_REF_SCORES[kind]
+    return TaskSpec(
+        name=name,
+        env_id=env,
+        horizon=horizon,
+        family="adroit",
+        dataset_id=f"mcnn/{kind}/{quality}-v0",
+        ref_min_score=lo,
+        ref_max_score=hi,
+        success_steps=success_steps,
+    )
+
+
+def _maze(size: Literal["umaze", "medium", "large"], horizon: int) -> TaskSpec:
+    env = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}[size]
+    return TaskSpec(
+        name=f"pointmaze-{size}",
+        env_id=env,
+        horizon=horizon,
+        family="pointmaze",
+        dataset_id=f"mcnn/pointmaze/{size}-v0",
+        env_kwargs={"continuing_task": True, "reset_target": False},
+    )
+
+
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in [
+        _adroit("door-human", "AdroitHandDoor-v1", 200, 25),
+        _adroit("door-expert", "AdroitHandDoor-v1", 200, 25),
+        _adroit("pen-expert", "AdroitHandPen-v1", 100, 20),
+        _adroit("pen-human", "AdroitHandPen-v1", 100, 20),
+        _adroit("hammer-human", "AdroitHandHammer-v1", 200, 25),
+        _adroit("relocate-human", "AdroitHandRelocate-v1", 200, 25),
+        # D4RL maze2d / Minari pointmaze horizons.
+        _maze("umaze", 300),
+        _maze("medium", 600),
+        _maze("large", 800),
+    ]
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    """Returns the :class:`TaskSpec` for ``name``.
+
+    Raises:
+        ValueError: if the task is unknown; the message lists the known tasks.
+    """
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(
+            f"Unknown task {name!r}. Known tasks: {sorted(TASKS)}. For another Minari dataset pass its id "
+            f"(e.g. 'D4RL/pen/human-v2') to torchrl_mcnn.data.load_minari_replay_buffer."
+        ) from None
+
+
+def normalized_score(task: str | TaskSpec, returns, ref_min: float | None = None, ref_max: float | None = None):
+    """D4RL normalized score ``100 * (R - min) / (max - min)``.
+
+    Works on a float, a numpy array or a tensor. ``ref_min``/``ref_max`` override the
+    task's references (PointMaze references are measured when the dataset is built).
+
+    Raises:
+        ValueError: if the task has no reference scores and none are given.
+    """
+    spec = task if isinstance(task, TaskSpec) else get_task(task)
+    lo = spec.ref_min_score if ref_min is None else ref_min
+    hi = spec.ref_max_score if ref_max is None else ref_max
+    if lo is None or hi is None:
+        raise ValueError(
+            f"Task {spec.name!r} has no reference scores; pass ref_min and ref_max (they are stored in the "
+            f"dataset's metadata as ref_min_score / ref_max_score)."
+        )
+    if hi == lo:
+        raise ValueError(f"Reference scores for {spec.name!r} are equal ({lo}); cannot normalize.")
+    return 100.0 * (returns - lo) / (hi - lo)
+
+
+def shared_data_dir(path: str | os.PathLike | None = None) -> Path:
+    """The folder holding the hand_dapg data (demos and DAPG policies).
+
+    Resolution order: the ``path`` argument, the ``TORCHRL_MCNN_SHARED_DATA`` environment
+    variable, then ``../shared/data/hand_dapg`` relative to the current directory.
+
+    Raises:
+        FileNotFoundError: naming the path tried and how to set it.
+    """
+    if path is None:
+        path = os.environ.get(SHARED_DATA_ENV_VAR) or Path("..") / "shared" / "data" / "hand_dapg"
+    p = Path(path).expanduser().resolve()
+    if not p.is_dir():
+        raise FileNotFoundError(
+            f"hand_dapg shared data folder not found at {str(p)!r}. Point {SHARED_DATA_ENV_VAR} (or the "
+            f"`shared_data` argument/config key) at the folder holding door-v0_demos.pickle and policies/."
+        )
+    return p
