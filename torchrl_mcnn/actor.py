@@ -1,0 +1,459 @@
+"""The MCNN actor: a TensorDictSequential of memory lookup, backbone and memory blend.
+
+``MCNNActor`` reads ``"observation"`` and writes ``"action"``. On the way it writes the
+nearest-memory keys under ``("memory", ...)`` (``index``, ``distance``, ``action`` and the
+blend ``weight``), the z-scored observation at ``("mcnn", "observation")`` and the raw backbone
+output at ``("mcnn", "raw_action")``. It works as-is in ``env.rollout``, in
+``torchrl.collectors.Collector`` and in a plain training loop (with ``BCLoss`` or
+:class:`~torchrl_mcnn.loss.MCNNLoss`).
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_mcnn import MCNNActor, build_memories
+    >>> obs, act = torch.randn(200, 5), torch.rand(200, 2) * 2 - 1
+    >>> bank = build_memories(obs, act, method="random", fraction=0.1, seed=0)
+    >>> actor = MCNNActor(bank)
+    >>> td = actor(TensorDict({"observation": bank.observations[:3]}, [3]))
+    >>> torch.allclose(td["action"], bank.actions[:3], atol=1e-6)  # at a memory: its action
+    True
+    >>> td["memory", "weight"].squeeze(-1)
+    tensor([1., 1., 1.])
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP
+
+from torchrl_mcnn.functional import SquashName, mcnn_blend, squash
+from torchrl_mcnn.memory_bank import MemoryBank
+
+__all__ = [
+    "MemoryLookup",
+    "ObservationScaler",
+    "MCNNBlend",
+    "MCNNActor",
+    "MLPBCActor",
+    "ActionScaler",
+    "make_mlp",
+    "MEMORY_KEYS",
+]
+
+#: Keys the lookup writes (relative to its ``memory_key`` prefix).
+MEMORY_KEYS = ("index", "distance", "action")
+
+
+def _key(prefix: NestedKey, name: str) -> tuple[str, ...]:
+    prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    return (*prefix, name)
+
+
+def make_mlp(in_features: int, out_features: int, num_cells: Sequence[int] = (256, 256)) -> MLP:
+    """The paper's backbone: a torchrl ``MLP`` with ReLU hidden layers (256-256 by default)."""
+    return MLP(in_features=in_features, out_features=out_features, num_cells=list(num_cells), activation_class=nn.ReLU)
+
+
+class ActionScaler(nn.Module):
+    """Maps actions between env units ``[low, high]`` and normalized units ``[-1, 1]``.
+
+    Args:
+        low: ``(A,)`` lower bounds (or a scalar); defaults to -1.
+        high: ``(A,)`` upper bounds; defaults to 1.
+        action_dim: the action size, to expand scalar bounds.
+
+    Raises:
+        ValueError: if a bound is not finite or ``high <= low``.
+    """
+
+    def __init__(self, low=None, high=None, action_dim: int | None = None):
+        super().__init__()
+        low = torch.as_tensor(-1.0 if low is None else low, dtype=torch.get_default_dtype())
+        high = torch.as_tensor(1.0 if high is None else high, dtype=torch.get_default_dtype())
+        if action_dim is not None:
+            low, high = low.expand(action_dim).clone(), high.expand(action_dim).clone()
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError(
+                "MCNN needs finite action bounds to normalize actions to [-1, 1]; got low/high "
+                f"{low.tolist()} / {high.tolist()}. Pass a Bounded action spec or action_low/action_high."
+            )
+        if (high <= low).any():
+            raise ValueError(f"action bounds must satisfy high > low, got low={low.tolist()}, high={high.tolist()}.")
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+
+    def normalize(self, action: torch.Tensor) -> torch.Tensor:
+        return 2.0 * (action - self.low) / (self.high - self.low) - 1.0
+
+    def unnormalize(self, action: torch.Tensor) -> torch.Tensor:
+        return self.low + (action + 1.0) * 0.5 * (self.high - self.low)
+
+    @classmethod
+    def from_spec(cls, action_spec, action_dim: int | None = None) -> ActionScaler:
+        """From a torchrl ``Bounded`` spec (or ``None`` for ``[-1, 1]``)."""
+        if action_spec is None:
+            return cls(action_dim=action_dim)
+        space = getattr(action_spec, "space", None)
+        if space is None or not hasattr(space, "low"):
+            raise ValueError(
+                f"MCNN needs a bounded action spec (torchrl Bounded); got {type(action_spec).__name__}. "
+                "Pass action_low/action_high instead."
+            )
+        return cls(space.low, space.high)
+
+
+class MemoryLookup(TensorDictModuleBase):
+    """Writes the nearest memory of ``observation`` under ``memory_key``: ``index``, ``distance``, ``action``.
+
+    This is the single lookup code path, shared by :class:`MCNNActor` and
+    :class:`~torchrl_mcnn.transform.MemoryTransform`.
+
+    Args:
+        memory_bank: the bank to search.
+        in_key: the observation key.
+        memory_key: prefix of the written keys.
+        reuse: if ``True`` and the input already carries the memory keys (e.g. written by a
+            ``MemoryTransform`` on the replay buffer), they are used as they are.
+    """
+
+    def __init__(
+        self,
+        memory_bank: MemoryBank,
+        in_key: NestedKey = "observation",
+        memory_key: NestedKey = "memory",
+        reuse: bool = False,
+    ):
+        super().__init__()
+        self.memory_bank = memory_bank
+        self.in_keys = [in_key]
+        self.memory_key = memory_key
+        self.out_keys = [_key(memory_key, k) for k in MEMORY_KEYS]
+        self.reuse = reuse
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.reuse and all(k in tensordict.keys(True) for k in self.out_keys):
+            return tensordict
+        in_key = self.in_keys[0]
+        obs = tensordict.get(in_key, None)
+        if obs is None:
+            raise KeyError(
+                f"MemoryLookup: the input has no {in_key!r} entry (keys: {list(tensordict.keys(True, True))})."
+            )
+        match = self.memory_bank.lookup(obs, key=str(in_key))
+        index_key, distance_key, action_key = self.out_keys
+        tensordict.set(index_key, match.index)
+        tensordict.set(distance_key, match.distance.unsqueeze(-1))
+        tensordict.set(action_key, match.action)
+        return tensordict
+
+
+class ObservationScaler(TensorDictModuleBase):
+    """Writes the z-scored observation ``(obs - loc) / scale`` (the backbone's input).
+
+    Args:
+        loc: ``(D,)`` mean.
+        scale: ``(D,)`` scale (already clamped).
+        in_key: observation key.
+        out_key: where the z-scored observation goes.
+    """
+
+    def __init__(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = ("mcnn", "observation"),
+    ):
+        super().__init__()
+        self.register_buffer("loc", loc.detach().clone())
+        self.register_buffer("scale", scale.detach().clone())
+        self.in_keys = [in_key]
+        self.out_keys = [out_key]
+
+    def set_stats(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        """Updates loc/scale in place (visible to losses holding functional copies)."""
+        if loc.shape != self.loc.shape:
+            raise ValueError(
+                f"ObservationScaler: new loc has shape {tuple(loc.shape)}, the actor was built for "
+                f"{tuple(self.loc.shape)}; build a new actor for a different observation size."
+            )
+        self.loc.copy_(loc)
+        self.scale.copy_(scale)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.in_keys[0])
+        if obs.shape[-1] != self.loc.shape[-1]:
+            raise ValueError(
+                f"{self.in_keys[0]!r} has shape {tuple(obs.shape)}, expected (*batch, {self.loc.shape[-1]})."
+            )
+        tensordict.set(self.out_keys[0], (obs - self.loc) / self.scale)
+        return tensordict
+
+
+class MCNNBlend(TensorDictModuleBase):
+    """``a = a_m w + L (1 - w) clip_beta(g)`` in normalized action units, written back in env units.
+
+    Reads the memory action and distance and the raw backbone output; writes ``action`` and
+    ``(memory_key, "weight")``.
+
+    Args:
+        action_scaler: maps between env and normalized action units.
+        lamda: ``lambda`` (paper: 10).
+        lipschitz: ``L`` (paper: 1).
+        squash: ``"hard"`` (the paper's leaky clip with annealed beta), ``"leaky"`` (its caller
+            keeps ``beta > 0``), ``"tanh"`` or ``"none"``.
+        raw_key: the backbone output key.
+        memory_key: prefix of the memory keys.
+        out_key: the action key.
+    """
+
+    def __init__(
+        self,
+        action_scaler: ActionScaler,
+        lamda: float = 10.0,
+        lipschitz: float = 1.0,
+        squash: SquashName = "hard",
+        raw_key: NestedKey = ("mcnn", "raw_action"),
+        memory_key: NestedKey = "memory",
+        out_key: NestedKey = "action",
+    ):
+        super().__init__()
+        if lamda < 0:
+            raise ValueError(f"lamda must be >= 0, got {lamda}.")
+        if lipschitz <= 0:
+            raise ValueError(f"lipschitz (L) must be > 0, got {lipschitz}.")
+        self.action_scaler = action_scaler
+        self.lamda = float(lamda)
+        self.lipschitz = float(lipschitz)
+        self.squash = squash
+        #: slope of the leaky clip; 0 except while a loss anneals it (see :meth:`beta_context`).
+        self.beta = 0.0
+        self.memory_key = memory_key
+        self.in_keys = [_key(memory_key, "action"), _key(memory_key, "distance"), raw_key]
+        self.out_keys = [out_key, _key(memory_key, "weight")]
+
+    @contextlib.contextmanager
+    def beta_context(self, beta: float):
+        """Temporarily sets ``beta`` (used by :class:`~torchrl_mcnn.loss.MCNNLoss` during training)."""
+        previous, self.beta = self.beta, float(beta)
+        try:
+            yield
+        finally:
+            self.beta = previous
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mem_action_key, distance_key, raw_key = self.in_keys
+        mem_action = self.action_scaler.normalize(tensordict.get(mem_action_key))
+        action, w = mcnn_blend(
+            mem_action,
+            tensordict.get(distance_key),
+            tensordict.get(raw_key),
+            lamda=self.lamda,
+            lipschitz=self.lipschitz,
+            beta=self.beta,
+            squash_kind=self.squash,
+        )
+        tensordict.set(self.out_keys[0], self.action_scaler.unnormalize(action))
+        tensordict.set(self.out_keys[1], w)
+        return tensordict
+
+
+def _wrap_backbone(
+    backbone: nn.Module | TensorDictModuleBase | None,
+    obs_dim: int,
+    action_dim: int,
+    num_cells: Sequence[int],
+    in_key: NestedKey,
+    out_key: NestedKey,
+) -> TensorDictModuleBase:
+    if backbone is None:
+        backbone = make_mlp(obs_dim, action_dim, num_cells)
+    if isinstance(backbone, TensorDictModuleBase):
+        return backbone
+    return TensorDictModule(backbone, in_keys=[in_key], out_keys=[out_key])
+
+
+class MCNNActor(TensorDictSequential):
+    """The MCNN policy as a ``TensorDictSequential``: lookup, scaler, backbone, blend.
+
+    Args:
+        memory_bank: a built :class:`~torchrl_mcnn.memory_bank.MemoryBank` (see
+            :func:`~torchrl_mcnn.builders.build_memories`). Its ``loc``/``scale`` z-score the
+            backbone input.
+        backbone: any ``nn.Module`` mapping the z-scored observation ``(*B, D)`` to a raw action
+            ``(*B, A)``, or a ``TensorDictModule`` (it should read ``("mcnn", "observation")``
+            and write ``("mcnn", "raw_action")``; its first out_key is used). Default: torchrl's
+            ``MLP`` 256-256 ReLU.
+        action_spec: a torchrl ``Bounded`` action spec: actions are normalized to ``[-1, 1]`` by
+            its bounds. Alternatively ``action_low``/``action_high``; default ``[-1, 1]``.
+        lamda: ``lambda`` (paper: 10).
+        lipschitz: ``L`` (paper: 1).
+        squash: how the backbone is bounded (``"hard"`` is the paper's).
+        num_cells: hidden sizes of the default MLP.
+        in_key: observation key.
+        out_key: action key.
+        memory_key: prefix of the memory keys.
+        reuse_memory_keys: use memory keys already in the input (precomputed by a
+            ``MemoryTransform``) instead of searching again.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_mcnn import MCNNActor, build_memories
+        >>> bank = build_memories(torch.randn(100, 4), torch.rand(100, 2), method="random", seed=0)
+        >>> actor = MCNNActor(bank, action_spec=Bounded(0.0, 1.0, shape=(2,)))
+        >>> from tensordict import TensorDict
+        >>> out = actor(TensorDict({"observation": torch.randn(7, 4)}, [7]))
+        >>> out["action"].shape, out["memory", "weight"].shape
+        (torch.Size([7, 2]), torch.Size([7, 1]))
+    """
+
+    def __init__(
+        self,
+        memory_bank: MemoryBank,
+        backbone: nn.Module | TensorDictModuleBase | None = None,
+        *,
+        action_spec=None,
+        action_low=None,
+        action_high=None,
+        lamda: float = 10.0,
+        lipschitz: float = 1.0,
+        squash: SquashName = "hard",
+        num_cells: Sequence[int] = (256, 256),
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "action",
+        memory_key: NestedKey = "memory",
+        reuse_memory_keys: bool = False,
+    ):
+        if not isinstance(memory_bank, MemoryBank):
+            raise TypeError(f"MCNNActor needs a MemoryBank, got {type(memory_bank).__name__}.")
+        if not memory_bank.is_built:
+            raise RuntimeError(
+                "MCNNActor: the memory bank is empty. Build it first with "
+                "`torchrl_mcnn.build_memories(observations, actions)` or `MemoryTransform.init_memories(data)`."
+            )
+        obs_dim, action_dim = memory_bank.obs_dim, memory_bank.action_dim
+        if action_spec is not None:
+            scaler = ActionScaler.from_spec(action_spec)
+        else:
+            scaler = ActionScaler(action_low, action_high, action_dim=action_dim)
+        if scaler.low.shape[-1] != action_dim:
+            raise ValueError(
+                f"action bounds have shape {tuple(scaler.low.shape)} but the memories hold actions of size {action_dim}."
+            )
+        norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
+        lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, reuse=reuse_memory_keys)
+        scaler_obs = ObservationScaler(memory_bank.loc, memory_bank.scale, in_key=in_key, out_key=norm_key)
+        net = _wrap_backbone(backbone, obs_dim, action_dim, num_cells, norm_key, raw_key)
+        blend = MCNNBlend(
+            scaler, lamda=lamda, lipschitz=lipschitz, squash=squash, raw_key=net.out_keys[0],
+            memory_key=memory_key, out_key=out_key,
+        )
+        super().__init__(lookup, scaler_obs, net, blend)
+
+    # named access to the parts
+    @property
+    def lookup(self) -> MemoryLookup:
+        return self.module[0]
+
+    @property
+    def memory_bank(self) -> MemoryBank:
+        return self.module[0].memory_bank
+
+    @property
+    def observation_scaler(self) -> ObservationScaler:
+        return self.module[1]
+
+    @property
+    def backbone(self) -> TensorDictModuleBase:
+        return self.module[2]
+
+    @property
+    def blend(self) -> MCNNBlend:
+        return self.module[3]
+
+    def set_memories(self, bank: MemoryBank, update_normalization: bool = True) -> None:
+        """Replaces the memories with those of ``bank`` (in place: losses built earlier see them).
+
+        Args:
+            bank: a built bank with the same observation and action sizes.
+            update_normalization: also copy its ``loc``/``scale`` into the backbone's input scaler.
+        """
+        if not bank.is_built:
+            raise RuntimeError("set_memories: the new memory bank is empty; build it first.")
+        if (bank.obs_dim, bank.action_dim) != (self.memory_bank.obs_dim, self.memory_bank.action_dim):
+            raise ValueError(
+                f"set_memories: new bank has obs/action sizes {(bank.obs_dim, bank.action_dim)}, the actor "
+                f"was built for {(self.memory_bank.obs_dim, self.memory_bank.action_dim)}."
+            )
+        self.memory_bank.set_memories(
+            bank.observations, bank.actions, indices=bank.indices, loc=bank.loc, scale=bank.scale, eps=0.0
+        )
+        if update_normalization:
+            self.observation_scaler.set_stats(bank.loc, bank.scale)
+
+
+class MLPBCActor(TensorDictSequential):
+    """The MLP-BC baseline: the same z-scored MLP with a tanh head, and no memories.
+
+    Args:
+        loc: ``(D,)`` observation mean (e.g. ``bank.loc`` or the dataset's).
+        scale: ``(D,)`` observation scale.
+        action_dim: ``A``.
+        backbone: optional module replacing the default 256-256 ReLU MLP.
+        action_spec / action_low / action_high: action bounds (default ``[-1, 1]``).
+        head: ``"tanh"`` (default) or ``"hard"`` (clamp).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = MLPBCActor(torch.zeros(4), torch.ones(4), action_dim=2)
+        >>> actor(TensorDict({"observation": torch.randn(3, 4)}, [3]))["action"].abs().max() <= 1
+        tensor(True)
+    """
+
+    def __init__(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        action_dim: int,
+        backbone: nn.Module | TensorDictModuleBase | None = None,
+        *,
+        action_spec=None,
+        action_low=None,
+        action_high=None,
+        head: Literal["tanh", "hard"] = "tanh",
+        num_cells: Sequence[int] = (256, 256),
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "action",
+    ):
+        scaler = ActionScaler.from_spec(action_spec) if action_spec is not None else ActionScaler(
+            action_low, action_high, action_dim=action_dim
+        )
+        norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
+        scaler_obs = ObservationScaler(torch.as_tensor(loc), torch.as_tensor(scale), in_key=in_key, out_key=norm_key)
+        net = _wrap_backbone(backbone, scaler_obs.loc.shape[-1], action_dim, num_cells, norm_key, raw_key)
+        head_module = _SquashHead(scaler, head, net.out_keys[0], out_key)
+        super().__init__(scaler_obs, net, head_module)
+
+
+class _SquashHead(TensorDictModuleBase):
+    def __init__(self, scaler: ActionScaler, kind: SquashName, in_key: NestedKey, out_key: NestedKey):
+        super().__init__()
+        self.action_scaler = scaler
+        self.kind = kind
+        self.in_keys = [in_key]
+        self.out_keys = [out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raw = tensordict.get(self.in_keys[0])
+        tensordict.set(self.out_keys[0], self.action_scaler.unnormalize(squash(raw, self.kind)))
+        return tensordict

@@ -1,0 +1,182 @@
+"""``MCNNLoss``: behaviour cloning for MCNN actors, with the beta schedule and memory diagnostics.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_mcnn import MCNNActor, MCNNLoss, build_memories
+    >>> obs, act = torch.randn(256, 4), torch.rand(256, 2) * 2 - 1
+    >>> actor = MCNNActor(build_memories(obs, act, method="random", seed=0))
+    >>> loss = MCNNLoss(actor)
+    >>> out = loss(TensorDict({"observation": obs, "action": act}, [256]))
+    >>> sorted(out.keys())
+    ['beta', 'loss_bc', 'memory_distance', 'memory_weight']
+    >>> out["loss_bc"].backward()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import _reduce
+
+from torchrl_mcnn.actor import MCNNActor
+from torchrl_mcnn.functional import beta_schedule
+
+__all__ = ["MCNNLoss"]
+
+
+class MCNNLoss(LossModule):
+    """Behaviour-cloning MSE on the MCNN action, in normalized action units.
+
+    It is torchrl's ``BCLoss`` with what MCNN needs on top:
+
+    * it steps the beta schedule: during each training forward the actor's clip uses
+      ``beta(step)`` (``"official"``: ``0.99 (1 - floor(step / 10) / 10)`` for 100 steps, then 0;
+      ``"constant"``: ``beta`` throughout, the leaky-clip ablation; ``"zero"``: the hard clip).
+      Outside the loss (rollouts, evaluation) beta is 0;
+    * it returns diagnostics: the mean memory weight ``w`` and distance over the batch;
+    * it sees rebuilt memories: the actor's memory bank is read live, never through the
+      functional copy of its buffers.
+
+    Args:
+        actor_network: an :class:`~torchrl_mcnn.actor.MCNNActor`.
+
+    Keyword Args:
+        loss_function: ``"l2"`` (MSE, default), ``"l1"`` or ``"smooth_l1"``.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
+        beta_schedule: ``"official"`` (default), ``"constant"`` or ``"zero"``.
+        beta: the starting (or constant) beta, default 0.99.
+        beta_warmup_steps: length of the annealing (official: 100).
+        normalize_actions: compare actions in normalized ``[-1, 1]`` units (default) or env units.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys.
+
+        Attributes:
+            action: the expert action (input) and the actor's prediction key. Default ``"action"``.
+            memory_weight: the blend weight the actor writes. Default ``("memory", "weight")``.
+            memory_distance: the nearest-memory distance. Default ``("memory", "distance")``.
+        """
+
+        action: NestedKey = "action"
+        memory_weight: NestedKey = ("memory", "weight")
+        memory_distance: NestedKey = ("memory", "distance")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_bc", "memory_weight", "memory_distance", "beta"]
+    actor_network: MCNNActor
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: MCNNActor,
+        *,
+        loss_function: Literal["l2", "mse", "l1", "smooth_l1"] = "l2",
+        reduction: Literal["mean", "sum", "none"] = "mean",
+        beta_schedule: Literal["official", "constant", "zero"] = "official",
+        beta: float = 0.99,
+        beta_warmup_steps: int = 100,
+        normalize_actions: bool = True,
+    ):
+        if not isinstance(actor_network, MCNNActor):
+            raise TypeError(
+                f"MCNNLoss needs an MCNNActor, got {type(actor_network).__name__}; use torchrl's BCLoss for other actors."
+            )
+        if loss_function not in ("l2", "mse", "l1", "smooth_l1"):
+            raise ValueError(f"Unsupported loss_function {loss_function!r}; use 'l2', 'l1' or 'smooth_l1'.")
+        if beta_schedule not in ("official", "constant", "zero"):
+            raise ValueError(f"Unknown beta_schedule {beta_schedule!r}; use 'official', 'constant' or 'zero'.")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"Unknown reduction {reduction!r}; use 'mean', 'sum' or 'none'.")
+        super().__init__()
+        self._in_keys = None
+        self.convert_to_functional(actor_network, "actor_network")
+        self.loss_function = loss_function
+        self.reduction = reduction
+        self.beta_schedule = beta_schedule
+        self.beta = float(beta)
+        self.beta_warmup_steps = int(beta_warmup_steps)
+        self.normalize_actions = normalize_actions
+        # the step of the beta schedule, saved in the state_dict so a resumed run continues it
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._in_keys = list(dict.fromkeys([self.tensor_keys.action, *self.actor_network.in_keys]))
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def set_keys(self, **kwargs) -> None:
+        super().set_keys(**kwargs)
+        self._in_keys = None
+
+    def current_beta(self) -> float:
+        """The beta the next training forward will use."""
+        if self.beta_schedule == "zero":
+            return 0.0
+        if self.beta_schedule == "constant":
+            return self.beta
+        return beta_schedule(int(self.step), warmup_steps=self.beta_warmup_steps, start=self.beta)
+
+    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        if self.loss_function in ("l2", "mse"):
+            return (pred - target).pow(2)
+        if self.loss_function == "l1":
+            return (pred - target).abs()
+        return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none")
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Computes ``loss_bc`` and the diagnostics; steps the beta schedule when training."""
+        action_key = self.tensor_keys.action
+        if action_key not in tensordict.keys(True, True):
+            raise KeyError(f"MCNNLoss: the batch has no expert action at {action_key!r}.")
+        tensordict = tensordict.copy()
+        expert = tensordict.get(action_key)
+        training = self.training and torch.is_grad_enabled()
+        beta = self.current_beta() if training else 0.0
+        blend = self.actor_network.blend
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            with blend.beta_context(beta):
+                out = self.actor_network(tensordict)
+        pred = out.get(blend.out_keys[0])
+        if pred.shape != expert.shape:
+            raise ValueError(
+                f"MCNNLoss: the actor's action has shape {tuple(pred.shape)} but the expert action {action_key!r} "
+                f"has shape {tuple(expert.shape)}."
+            )
+        if self.normalize_actions:
+            scaler = blend.action_scaler
+            pred, expert = scaler.normalize(pred), scaler.normalize(expert)
+        loss = self._distance(pred, expert)  # elementwise, as BCLoss's MSE
+        loss = _reduce(loss, self.reduction)
+        weight = out.get(self.tensor_keys.memory_weight).detach()
+        distance = out.get(self.tensor_keys.memory_distance).detach()
+        if training:
+            self.step += 1
+        return TensorDict(
+            {
+                "loss_bc": loss,
+                "memory_weight": weight.mean(),
+                "memory_distance": distance.mean(),
+                "beta": torch.tensor(beta),
+            },
+            batch_size=[],
+        )

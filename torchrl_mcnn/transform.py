@@ -1,0 +1,181 @@
+"""``MemoryTransform``: builds the memories from data and writes nearest-memory keys.
+
+Fitted like ``ObservationNorm.init_stats``, but on data: :meth:`MemoryTransform.init_memories`
+takes a ``TensorDict`` or a ``ReplayBuffer``. Appended to a ``ReplayBuffer`` it writes the
+nearest-memory keys into each sampled batch; appended to a ``TransformedEnv`` it writes them
+into every observation and updates the observation spec, so ``check_env_specs`` passes.
+It uses the same lookup module (:class:`~torchrl_mcnn.actor.MemoryLookup`) as the actor.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_mcnn import MemoryTransform
+    >>> data = TensorDict({"observation": torch.randn(500, 3), "action": torch.rand(500, 2)}, [500])
+    >>> t = MemoryTransform()
+    >>> bank = t.init_memories(data, method="kmeans", fraction=0.05, seed=0)
+    >>> bank.num_memories
+    25
+    >>> out = t(data[:4].clone())
+    >>> sorted(out["memory"].keys())
+    ['action', 'distance', 'index']
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from torchrl_mcnn.actor import MEMORY_KEYS, MemoryLookup, _key
+from torchrl_mcnn.builders import build_memories
+from torchrl_mcnn.memory_bank import DistanceSpace, MemoryBank
+
+__all__ = ["MemoryTransform", "collect_pairs"]
+
+logger = logging.getLogger(__name__)
+
+
+def collect_pairs(
+    data: Any, obs_key: NestedKey = "observation", action_key: NestedKey = "action"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``(observation, action)`` pairs of a TensorDict or a ReplayBuffer, flattened to ``(N, D)``/``(N, A)``.
+
+    Raises:
+        KeyError: if a key is missing (the message lists the keys present).
+        TypeError: for an unsupported data type.
+    """
+    if isinstance(data, TensorDictBase):
+        td = data
+    elif hasattr(data, "storage") and hasattr(data, "__len__"):
+        n = len(data)
+        if n == 0:
+            raise ValueError("collect_pairs: the replay buffer is empty; extend it with data first.")
+        td = data.storage[:n]
+    else:
+        raise TypeError(f"Expected a TensorDict or a ReplayBuffer, got {type(data).__name__}.")
+    keys = td.keys(True, True)
+    for k in (obs_key, action_key):
+        if k not in keys:
+            raise KeyError(f"collect_pairs: no {k!r} entry in the data; keys are {sorted(map(str, keys))}.")
+    obs, act = td.get(obs_key), td.get(action_key)
+    return obs.reshape(-1, obs.shape[-1]), act.reshape(-1, act.shape[-1])
+
+
+class MemoryTransform(Transform):
+    """Writes ``(memory_key, "index" | "distance" | "action")`` for each observation.
+
+    Args:
+        memory_bank: an existing bank (e.g. ``actor.memory_bank``, so actor and transform share
+            it). If ``None``, an empty one is created; fill it with :meth:`init_memories`.
+        in_keys: the observation key (one).
+        memory_key: prefix of the written keys.
+        distance_space: for a new bank, where the nearest memory is picked.
+    """
+
+    def __init__(
+        self,
+        memory_bank: MemoryBank | None = None,
+        in_keys: list[NestedKey] | None = None,
+        memory_key: NestedKey = "memory",
+        distance_space: DistanceSpace = "normalized",
+    ):
+        in_keys = ["observation"] if in_keys is None else list(in_keys)
+        if len(in_keys) != 1:
+            raise ValueError(f"MemoryTransform takes exactly one observation key, got {in_keys}.")
+        out_keys = [_key(memory_key, k) for k in MEMORY_KEYS]
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        if memory_bank is None:
+            memory_bank = MemoryBank(distance_space=distance_space)
+        self.memory_bank = memory_bank
+        self.memory_key = memory_key
+        self._lookup = MemoryLookup(memory_bank, in_key=in_keys[0], memory_key=memory_key)
+
+    @property
+    def initialized(self) -> bool:
+        return self.memory_bank.is_built
+
+    def init_memories(
+        self,
+        data: Any,
+        *,
+        method: str = "neural_gas",
+        fraction: float | None = 0.1,
+        num_memories: int | None = None,
+        seed: int = 0,
+        action_key: NestedKey = "action",
+        **kwargs,
+    ) -> MemoryBank:
+        """Builds the memories from ``data`` (a TensorDict or a ReplayBuffer) and loads them into the bank.
+
+        Rebuilding is allowed: the bank is updated in place, so an actor or loss sharing it sees
+        the new memories.
+
+        Args:
+            data: the dataset, with the observation key and ``action_key``.
+            method: ``"neural_gas"``, ``"kmeans"`` or ``"random"``.
+            fraction: share of the dataset kept as memories (default 10%).
+            num_memories: an exact count instead of ``fraction``.
+            seed: builder seed.
+            action_key: where the actions are.
+            **kwargs: passed to :func:`~torchrl_mcnn.builders.build_memories`.
+
+        Returns:
+            The (shared) memory bank.
+        """
+        obs, act = collect_pairs(data, self.in_keys[0], action_key)
+        built = build_memories(
+            obs, act, method=method, fraction=fraction, num_memories=num_memories, seed=seed,
+            distance_space=self.memory_bank.distance_space, **kwargs,
+        )
+        self.memory_bank.set_memories(
+            built.observations.to(self.memory_bank.observations.dtype),
+            built.actions.to(self.memory_bank.observations.dtype),
+            indices=built.indices, loc=built.loc, scale=built.scale, eps=0.0,
+        )
+        logger.info("MemoryTransform: built %d memories with %s", self.memory_bank.num_memories, method)
+        return self.memory_bank
+
+    # ----------------------------------------------------------------- transform
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._lookup(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._lookup(tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._lookup(tensordict_reset)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        in_key = self.in_keys[0]
+        if in_key not in observation_spec.keys(True, True):
+            raise KeyError(
+                f"MemoryTransform: the observation spec has no {in_key!r} entry "
+                f"(keys: {list(observation_spec.keys(True, True))})."
+            )
+        obs_spec = observation_spec[in_key]
+        if not self.memory_bank.is_built:
+            raise RuntimeError(
+                "MemoryTransform: the memory bank is empty, so the spec of the memory keys is unknown. "
+                "Call `transform.init_memories(data)` (or pass a built bank) before appending it to an env."
+            )
+        batch = obs_spec.shape[:-1]
+        device = obs_spec.device
+        dtype = self.memory_bank.observations.dtype
+        index_key, distance_key, action_key = self.out_keys
+        observation_spec[index_key] = Unbounded(shape=batch, dtype=torch.long, device=device)
+        observation_spec[distance_key] = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
+        observation_spec[action_key] = Unbounded(
+            shape=(*batch, self.memory_bank.action_dim), dtype=dtype, device=device
+        )
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(in_keys={self.in_keys}, bank={self.memory_bank.extra_repr()})"
