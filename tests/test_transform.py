@@ -5,11 +5,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
-from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mcnn import MCNNActor, MemoryTransform, build_memories
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.envs import make_env
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +64,7 @@ def door_env_bank(door_pairs):
 
 
 def _door_env(bank):
-    env = TransformedEnv(GymEnv("AdroitHandDoor-v1"), DoubleToFloat())
+    env = make_env("door-human")
     env.append_transform(MemoryTransform(bank))
     return env
 
@@ -85,8 +84,8 @@ def test_transform_errors():
     t = MemoryTransform()
     with pytest.raises(RuntimeError, match="MemoryBank is empty"):
         t(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
-    env = TransformedEnv(GymEnv("AdroitHandDoor-v1"), DoubleToFloat())
-    with pytest.raises(RuntimeError, match="call `transform.init_memories"):
+    env = make_env("door-human")
+    with pytest.raises(RuntimeError, match="Call `transform.init_memories"):
         env.append_transform(MemoryTransform())
         env.observation_spec  # noqa: B018
     env.close()
@@ -100,8 +99,7 @@ def test_transform_errors():
 
 def test_actor_in_env_rollout_and_collector(door_env_bank):
     actor = MCNNActor(door_env_bank)
-    env = TransformedEnv(GymEnv("AdroitHandDoor-v1"), DoubleToFloat())
-    env.set_seed(0)
+    env = make_env("door-human", seed=0)
     td = env.rollout(20, actor)
     assert td["action"].shape == (20, 28) and td["memory", "weight"].shape == (20, 1)
     assert td["action"].abs().max() <= 1.0

@@ -25,6 +25,7 @@ from typing import Literal
 __all__ = [
     "TaskSpec",
     "TASKS",
+    "POINTMAZE_EVAL_MAPS",
     "ADROIT_REF_SCORES",
     "get_task",
     "normalized_score",
@@ -85,6 +86,40 @@ def _adroit(name: str, env: str, horizon: int, success_steps: int) -> TaskSpec:
     )
 
 
+_G = "g"
+#: Minari's single-goal evaluation maps for PointMaze (the goal cell is "g", resets are any other free cell).
+POINTMAZE_EVAL_MAPS: dict[str, list[list[int | str]]] = {
+    "umaze": [
+        [1, 1, 1, 1, 1],
+        [1, _G, 0, 0, 1],
+        [1, 1, 1, 0, 1],
+        [1, 0, 0, 0, 1],
+        [1, 1, 1, 1, 1],
+    ],
+    "medium": [
+        [1, 1, 1, 1, 1, 1, 1, 1],
+        [1, 0, 0, 1, 1, 0, 0, 1],
+        [1, 0, 0, 1, 0, 0, 0, 1],
+        [1, 1, 0, 0, 0, 1, 1, 1],
+        [1, 0, 0, 1, 0, 0, 0, 1],
+        [1, 0, 1, 0, 0, 1, 0, 1],
+        [1, 0, 0, 0, 1, 0, _G, 1],
+        [1, 1, 1, 1, 1, 1, 1, 1],
+    ],
+    "large": [
+        [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1],
+        [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 1],
+        [1, 0, 1, 1, 0, 1, 0, 1, 0, 1, 0, 1],
+        [1, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1],
+        [1, 0, 1, 1, 1, 1, 0, 1, 1, 1, 0, 1],
+        [1, 0, 0, 1, 0, 1, 0, 0, 0, 0, 0, 1],
+        [1, 1, 0, 1, 0, 1, 0, 1, 0, 1, 1, 1],
+        [1, 0, 0, 1, 0, 0, 0, 1, 0, _G, 0, 1],
+        [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1],
+    ],
+}
+
+
 def _maze(size: Literal["umaze", "medium", "large"], horizon: int) -> TaskSpec:
     env = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}[size]
     return TaskSpec(
@@ -93,7 +128,8 @@ def _maze(size: Literal["umaze", "medium", "large"], horizon: int) -> TaskSpec:
         horizon=horizon,
         family="pointmaze",
         dataset_id=f"mcnn/pointmaze/{size}-v0",
-        env_kwargs={"continuing_task": True, "reset_target": False},
+        # evaluation: one fixed goal (Minari's eval maps), no target resets
+        env_kwargs={"continuing_task": True, "reset_target": False, "maze_map": POINTMAZE_EVAL_MAPS[size]},
     )
 
 

@@ -1,0 +1,412 @@
+"""Policy evaluation on the real MuJoCo envs: returns, D4RL normalized scores and success rates.
+
+:func:`evaluate` runs ``episodes`` deterministic episodes of a policy in the env built by
+:func:`torchrl_mcnn.envs.make_env`. Episode ``i`` starts from ``env.reset(seed=seed + i)``: two
+policies evaluated with the same ``seed`` (and :func:`evaluate_many` always does this) meet the
+same initial states and goals, so their scores can be compared episode by episode.
+
+Success follows the original benchmarks:
+
+* Adroit (hand_dapg / D4RL ``evaluate_success``): an episode succeeds when the goal flag
+  (``goal_achieved`` in D4RL, ``info["success"]`` in gymnasium-robotics) is set on **more than**
+  ``task.success_steps`` steps (door, hammer, relocate: > 25; pen: > 20).
+* PointMaze: an episode succeeds when the ball reached the goal at any step (``info["success"]``;
+  the envs use ``continuing_task=True, reset_target=False``, so the goal stays put).
+
+Examples:
+    >>> import torch
+    >>> from tensordict.nn import TensorDictModule
+    >>> from torchrl_mcnn.evaluation import evaluate
+    >>> policy = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 28), ["observation"], ["action"])
+    >>> result = evaluate(policy, "door-human", episodes=2, seed=0)
+    >>> result.seeds, result.lengths, result.success_rate
+    ([0, 1], [200, 200], 0.0)
+    >>> sorted(result.as_dict())[:3]
+    ['episodes', 'lengths', 'mean_return']
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_mcnn.envs import SUCCESS_KEY, make_env, resolve_task
+from torchrl_mcnn.tasks import TaskSpec, normalized_score
+
+__all__ = ["EvalResult", "evaluate", "evaluate_many", "episode_success", "check_policy_output"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalResult:
+    """Per-episode results of :func:`evaluate` and their summaries.
+
+    Attributes:
+        task: the task name.
+        seeds: the reset seed of each episode (``seed + i``).
+        returns: undiscounted return of each episode.
+        lengths: number of steps of each episode.
+        success_steps: number of steps on which the env's success flag was set, per episode.
+        successes: whether each episode counts as a success (see the module docstring).
+        normalized: D4RL normalized score x100 per episode, or ``None`` without reference scores.
+        seconds: wall-clock time of the evaluation.
+        rollouts: the rollout TensorDicts (``return_rollouts=True``), else ``None``.
+    """
+
+    task: str
+    seeds: list[int]
+    returns: list[float]
+    lengths: list[int]
+    success_steps: list[int]
+    successes: list[bool]
+    normalized: list[float] | None = None
+    seconds: float = 0.0
+    rollouts: list[TensorDictBase] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def episodes(self) -> int:
+        """The number of episodes."""
+        return len(self.returns)
+
+    @property
+    def mean_return(self) -> float:
+        """Mean episode return."""
+        return float(np.mean(self.returns))
+
+    @property
+    def std_return(self) -> float:
+        """Standard deviation of the episode returns (population, ``ddof=0``)."""
+        return float(np.std(self.returns))
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of successful episodes, in [0, 1]."""
+        return float(np.mean(self.successes))
+
+    @property
+    def normalized_mean(self) -> float | None:
+        """Mean D4RL normalized score (x100), or ``None``."""
+        return None if self.normalized is None else float(np.mean(self.normalized))
+
+    @property
+    def normalized_std(self) -> float | None:
+        """Standard deviation (``ddof=0``) of the per-episode normalized scores, or ``None``."""
+        return None if self.normalized is None else float(np.std(self.normalized))
+
+    def as_dict(self) -> dict[str, Any]:
+        """The summaries and per-episode lists as plain Python values (no rollouts), for logging.
+
+        Examples:
+            >>> r = EvalResult("door-human", [0, 1], [1.0, 3.0], [200, 200], [0, 30], [False, True], [10.0, 20.0])
+            >>> d = r.as_dict()
+            >>> d["mean_return"], d["std_return"], d["success_rate"], d["normalized_mean"]
+            (2.0, 1.0, 0.5, 15.0)
+        """
+        return {
+            "task": self.task,
+            "episodes": self.episodes,
+            "mean_return": self.mean_return,
+            "std_return": self.std_return,
+            "normalized_mean": self.normalized_mean,
+            "normalized_std": self.normalized_std,
+            "success_rate": self.success_rate,
+            "seeds": list(self.seeds),
+            "returns": list(self.returns),
+            "normalized": None if self.normalized is None else list(self.normalized),
+            "lengths": list(self.lengths),
+            "success_steps": list(self.success_steps),
+            "successes": list(self.successes),
+            "seconds": self.seconds,
+        }
+
+
+def episode_success(
+    task: str | TaskSpec, flags: torch.Tensor | np.ndarray | Sequence[bool]
+) -> tuple[bool, int]:
+    """Applies the task's success rule to one episode's per-step success flags.
+
+    Args:
+        task: the task (name or spec).
+        flags: the env's per-step success flags (``rollout["next", "success"]``), any shape.
+
+    Returns:
+        ``(success, n)`` where ``n`` is the number of steps with the flag set.
+
+    Examples:
+        >>> episode_success("door-human", [True] * 24)
+        (False, 24)
+        >>> episode_success("door-human", [True] * 25)
+        (True, 25)
+        >>> episode_success("pointmaze-umaze", [False, True, False])
+        (True, 1)
+    """
+    spec = resolve_task(task)
+    n = int(torch.as_tensor(np.asarray(flags, dtype=bool)).sum().item())
+    if spec.family == "adroit":
+        if spec.success_steps is None:
+            raise ValueError(f"Adroit task {spec.name!r} has no success_steps in its TaskSpec.")
+        # The issue's rule: goal achieved on >= success_steps steps (hand_dapg's own scripts use
+        # a strict >, one step stricter).
+        return n >= spec.success_steps, n
+    return n > 0, n
+
+
+def check_policy_output(tensordict: TensorDictBase | None, env: EnvBase, *, where: str = "") -> None:
+    """Checks the action a policy wrote into ``tensordict`` against ``env``'s action spec.
+
+    Args:
+        tensordict: the tensordict after the policy ran (``None`` if the policy returned nothing).
+        env: the env whose ``action_key`` and ``action_spec`` are expected.
+        where: a note for the messages, e.g. ``" at step 3 of episode 0 (seed 0)"``.
+
+    Raises:
+        KeyError: if there is no action entry (the message names the key and what was written).
+        ValueError: if the action's shape differs from the env's action spec, or it is not finite.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_mcnn.envs import make_env
+        >>> env = make_env("pointmaze-umaze")
+        >>> check_policy_output(TensorDict(action=torch.zeros(2)), env)
+        >>> check_policy_output(TensorDict(action=torch.zeros(3)), env)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: The policy's 'action' has shape (3,), but this env expects shape (2,)...
+    """
+    key = env.action_key
+    if tensordict is None or key not in tensordict.keys(True):
+        keys = sorted(map(str, tensordict.keys(True, True))) if tensordict is not None else []
+        raise KeyError(
+            f"The policy wrote no {key!r} entry{where} (the tensordict after the policy has {keys}). "
+            f"Evaluation needs a TensorDictModule reading 'observation' and writing {key!r}, "
+            f"e.g. TensorDictModule(net, in_keys=['observation'], out_keys=[{key!r}])."
+        )
+    action = tensordict.get(key)
+    expected = tuple(env.action_spec.shape)
+    if tuple(action.shape) != expected:
+        raise ValueError(
+            f"The policy's {key!r} has shape {tuple(action.shape)}, but this env expects shape "
+            f"{expected}{where} (its action spec; the observation tensordict has batch size "
+            f"{tuple(tensordict.batch_size)}). Write actions of shape {expected} in env units: "
+            f"nothing is broadcast."
+        )
+    if not torch.isfinite(action).all():
+        raise ValueError(f"The policy's {key!r} is not finite{where}: {action}.")
+
+
+class _CheckedPolicy(TensorDictModuleBase):
+    """Runs the policy and checks its action at every step, so a bad action stops the episode."""
+
+    def __init__(self, policy: TensorDictModuleBase, env: EnvBase, episode: int, seed: int):
+        super().__init__()
+        self.policy = policy
+        self.env = env
+        self.episode = episode
+        self.seed = seed
+        self.in_keys = list(getattr(policy, "in_keys", ["observation"]))
+        self.out_keys = list(getattr(policy, "out_keys", [env.action_key]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.policy(tensordict)
+        if out is None:  # a policy that only writes in place
+            out = tensordict
+        step = tensordict.get("step_count", None)
+        step = int(step.reshape(-1)[0]) if step is not None else -1
+        check_policy_output(
+            out, self.env, where=f" at step {step} of episode {self.episode} (seed {self.seed})"
+        )
+        return out
+
+
+def _set_eval(policy: Any) -> bool | None:
+    if isinstance(policy, torch.nn.Module):
+        was_training = policy.training
+        policy.eval()
+        return was_training
+    return None
+
+
+def evaluate(
+    policy: TensorDictModuleBase,
+    task: str | TaskSpec,
+    *,
+    episodes: int = 10,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    ref_min: float | None = None,
+    ref_max: float | None = None,
+    progress: bool = False,
+    return_rollouts: bool = False,
+    env: EnvBase | None = None,
+) -> EvalResult:
+    """Evaluates ``policy`` for ``episodes`` episodes with deterministic actions.
+
+    The policy runs under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` and
+    ``torch.no_grad()``, in ``eval()`` mode (its training flag is restored afterwards). Episode
+    ``i`` is ``env.rollout(horizon, policy, tensordict=env.reset(seed=seed + i))``, truncated at
+    the task's D4RL horizon. Every call with the same ``seed`` uses the same episode seeds, so
+    methods evaluated with the same ``seed`` are compared on the same initial states and goals.
+
+    Args:
+        policy: a TensorDictModule reading ``"observation"`` and writing ``"action"`` (env units,
+            shape ``env.action_spec.shape``).
+        task: a task name or :class:`~torchrl_mcnn.tasks.TaskSpec`.
+        episodes: the number of episodes.
+        seed: the first episode's seed.
+        device: the env's device (the policy must already live there).
+        ref_min: reference min return for the normalized score; defaults to the task's (PointMaze
+            references come from the dataset metadata, ``ref_min_score``).
+        ref_max: reference max return; as ``ref_min``.
+        progress: show a tqdm progress bar over episodes.
+        return_rollouts: keep each episode's rollout TensorDict (with whatever the policy wrote,
+            e.g. ``("memory", "weight")``) in :attr:`EvalResult.rollouts`.
+        env: an env from :func:`~torchrl_mcnn.envs.make_env` to reuse (it is not closed).
+
+    Returns:
+        An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available.
+
+    Raises:
+        ValueError: for an unknown task, ``episodes < 1``, or a wrongly shaped or non-finite action (the
+            message names the step, episode and seed).
+        KeyError: if the policy writes no ``"action"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> net = torch.nn.Linear(8, 2)
+        >>> policy = TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
+        >>> r = evaluate(policy, "pointmaze-umaze", episodes=1, seed=3)
+        >>> r.lengths, r.normalized  # no PointMaze references unless ref_min/ref_max are given
+        ([300], None)
+    """
+    spec = resolve_task(task)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}.")
+    own_env = env is None
+    if env is None:
+        env = make_env(spec, device=device)
+    horizon = spec.horizon
+    has_refs = (ref_min if ref_min is not None else spec.ref_min_score) is not None and (
+        ref_max if ref_max is not None else spec.ref_max_score
+    ) is not None
+
+    seeds = [seed + i for i in range(episodes)]
+    returns: list[float] = []
+    lengths: list[int] = []
+    counts: list[int] = []
+    successes: list[bool] = []
+    rollouts: list[TensorDictBase] = []
+    start = time.perf_counter()
+    was_training = _set_eval(policy)
+    iterator: Sequence[int] = seeds
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(seeds, desc=f"eval {spec.name}", unit="ep")
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for i, episode_seed in enumerate(iterator):
+                td0 = env.reset(seed=episode_seed)
+                rollout = env.rollout(
+                    max_steps=horizon,
+                    policy=_CheckedPolicy(policy, env, i, episode_seed),
+                    tensordict=td0,
+                    auto_reset=False,
+                    break_when_any_done=True,
+                )
+                ret = float(rollout.get(("next", "reward")).double().sum().item())
+                ok, n = episode_success(spec, rollout.get(("next", SUCCESS_KEY)))
+                returns.append(ret)
+                lengths.append(int(rollout.shape[0]))
+                counts.append(n)
+                successes.append(ok)
+                if return_rollouts:
+                    rollouts.append(rollout)
+                logger.debug(
+                    "%s episode %d (seed %d): return %.3f, %d steps, success %s (%d flagged steps)",
+                    spec.name,
+                    i,
+                    episode_seed,
+                    ret,
+                    rollout.shape[0],
+                    ok,
+                    n,
+                )
+    finally:
+        if was_training:
+            policy.train(True)
+        if own_env:
+            env.close()
+
+    normalized = None
+    if has_refs:
+        normalized = [float(normalized_score(spec, r, ref_min=ref_min, ref_max=ref_max)) for r in returns]
+    result = EvalResult(
+        task=spec.name,
+        seeds=seeds,
+        returns=returns,
+        lengths=lengths,
+        success_steps=counts,
+        successes=successes,
+        normalized=normalized,
+        seconds=time.perf_counter() - start,
+        rollouts=rollouts if return_rollouts else None,
+    )
+    norm = "n/a" if result.normalized_mean is None else f"{result.normalized_mean:.1f}"
+    logger.info(
+        "%s: return %.2f +- %.2f, normalized %s, success %.0f%% over %d episodes (seeds %d..%d) in %.1fs",
+        spec.name,
+        result.mean_return,
+        result.std_return,
+        norm,
+        100 * result.success_rate,
+        episodes,
+        seeds[0],
+        seeds[-1],
+        result.seconds,
+    )
+    return result
+
+
+def evaluate_many(
+    policies: Mapping[str, TensorDictModuleBase],
+    task: str | TaskSpec,
+    **kwargs: Any,
+) -> dict[str, EvalResult]:
+    """Evaluates several policies on the same episode seeds (paired comparison).
+
+    Each policy gets :func:`evaluate` with the same ``kwargs`` (so the same ``seed`` and
+    ``episodes``); ``result[a].returns[i]`` and ``result[b].returns[i]`` come from the same
+    initial state and goal. One env is built and reused for all policies.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> zero = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 28), ["observation"], ["action"])
+        >>> one = TensorDictModule(lambda o: torch.ones(*o.shape[:-1], 28), ["observation"], ["action"])
+        >>> res = evaluate_many({"zero": zero, "one": one}, "door-human", episodes=2, seed=5)
+        >>> res["zero"].seeds == res["one"].seeds == [5, 6]
+        True
+    """
+    spec = resolve_task(task)
+    env = kwargs.pop("env", None)
+    own_env = env is None
+    if env is None:
+        env = make_env(spec, device=kwargs.get("device", "cpu"))
+    try:
+        return {name: evaluate(policy, spec, env=env, **kwargs) for name, policy in policies.items()}
+    finally:
+        if own_env:
+            env.close()
