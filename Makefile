@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m torchrl_mcnn.demo
+	$(PY) recipes/demo.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests

@@ -81,17 +81,6 @@ def test_actor_state_dict_gives_identical_actions(bank, tmp_path):
     assert fresh.memory_bank.num_memories == 40
 
 
-def test_actor_reuses_precomputed_memory_keys(bank):
-    actor = MCNNActor(bank, action_spec=SPEC, reuse_memory_keys=True)
-    q = TensorDict({"observation": torch.randn(4, 6)}, [4])
-    fake = q.clone()
-    fake["memory"] = TensorDict(
-        {"index": torch.zeros(4, dtype=torch.long), "distance": torch.zeros(4, 1), "action": torch.ones(4, 2)}, [4]
-    )
-    out = actor(fake)
-    assert torch.allclose(out["action"], torch.ones(4, 2))  # used the given keys (w = 1)
-
-
 def test_actor_errors(bank):
     with pytest.raises(RuntimeError, match="the memory bank is empty"):
         MCNNActor(MemoryBank(6, 2))

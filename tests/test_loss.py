@@ -20,7 +20,7 @@ def _train(loss_module, params, obs, act, steps=300, seed=0):
         opt.zero_grad()
         out["loss_bc"].backward()
         opt.step()
-        losses.append(float(out["loss_bc"]))
+        losses.append(out["loss_bc"].item())
     return losses
 
 
@@ -112,3 +112,17 @@ def test_mcnn_loss_errors():
         loss(TensorDict({"observation": obs, "action": torch.zeros(8, 3)}, [8]))
     loss.set_keys(action="expert")
     assert "expert" in loss.in_keys
+
+
+def test_train_on_network_fits_the_bounded_network_alone():
+    obs, act = torch.randn(64, 3), torch.rand(64, 2) * 2 - 1
+    actor = MCNNActor(MemoryBank.from_tensors(obs, act), squash="tanh")  # every point is a memory
+    td = TensorDict({"observation": obs, "action": act}, [64])
+    with torch.no_grad():
+        blend_loss = float(MCNNLoss(actor)(td.clone())["loss_bc"])
+        net_loss = float(MCNNLoss(actor, train_on="network")(td.clone())["loss_bc"])
+        raw = actor(td.clone())["mcnn", "raw_action"]
+    assert blend_loss == pytest.approx(0.0, abs=1e-10)  # w = 1 at every point
+    assert net_loss == pytest.approx(float(((torch.tanh(raw) - act) ** 2).mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="Unknown train_on"):
+        MCNNLoss(actor, train_on="memories")

@@ -7,7 +7,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_mcnn import MCNNActor, MemoryTransform, build_memories
+from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, build_memories
 from torchrl_mcnn.envs import make_env
 
 
@@ -46,15 +46,32 @@ def test_transform_on_replay_buffer_writes_exact_memory_keys(door_data):
     assert torch.all(out["memory", "distance"] == 0)
 
 
-def test_actor_reuses_transform_keys_and_matches_direct_lookup(door_data):
+def test_loss_reuses_transform_keys_and_matches_direct_lookup(door_data):
     actor = MCNNActor(build_memories(door_data["observation"], door_data["action"], method="random", seed=0))
     t = MemoryTransform(actor.memory_bank)
     rb = ReplayBuffer(storage=LazyTensorStorage(door_data.shape[0]), batch_size=32, transform=t)
     rb.extend(door_data)
     batch = rb.sample()
-    reuse = MCNNActor(actor.memory_bank, action_spec=None, reuse_memory_keys=True)
-    reuse.load_state_dict(actor.state_dict())
-    assert torch.allclose(reuse(batch.clone())["action"], actor(batch.exclude("memory"))["action"])
+    with torch.no_grad():
+        reused = MCNNLoss(actor, reuse_memory_keys=True)(batch.clone())["loss_bc"]
+        direct = MCNNLoss(actor)(batch.exclude("memory"))["loss_bc"]
+    assert torch.allclose(reused, direct)
+    # the reuse really skips the search: fake keys (w = 1 at the expert action) give a zero loss
+    fake = batch.clone()
+    fake["memory", "action"] = fake["action"]
+    fake["memory", "distance"] = torch.zeros(32, 1)
+    with torch.no_grad():
+        assert float(MCNNLoss(actor, reuse_memory_keys=True)(fake)["loss_bc"]) == pytest.approx(0.0, abs=1e-10)
+    assert actor.lookup.reuse is False  # only inside the loss
+
+
+def test_actor_rollout_never_reuses_stale_memory_keys(door_env_bank):
+    actor = MCNNActor(door_env_bank)
+    env = make_env("door-human", seed=0)
+    td = env.rollout(15, actor)
+    match = door_env_bank.lookup(td["observation"])
+    assert torch.equal(td["memory", "index"], match.index)
+    env.close()
 
 
 @pytest.fixture(scope="module")

@@ -121,7 +121,10 @@ class MemoryLookup(TensorDictModuleBase):
         in_key: the observation key.
         memory_key: prefix of the written keys.
         reuse: if ``True`` and the input already carries the memory keys (e.g. written by a
-            ``MemoryTransform`` on the replay buffer), they are used as they are.
+            ``MemoryTransform`` on the replay buffer), they are used as they are. Leave it off in
+            env rollouts: ``step_mdp`` carries the previous step's keys over, so they would be
+            stale. :class:`~torchrl_mcnn.loss.MCNNLoss` switches it on only inside its forward
+            (``reuse_memory_keys=True``), where the keys come from the replay buffer.
     """
 
     def __init__(
@@ -138,8 +141,17 @@ class MemoryLookup(TensorDictModuleBase):
         self.out_keys = [_key(memory_key, k) for k in MEMORY_KEYS]
         self.reuse = reuse
 
+    @contextlib.contextmanager
+    def reuse_context(self, reuse: bool = True):
+        """Temporarily reuses memory keys already present in the input."""
+        previous, self.reuse = self.reuse, reuse
+        try:
+            yield
+        finally:
+            self.reuse = previous
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.reuse and all(k in tensordict.keys(True) for k in self.out_keys):
+        if self.reuse and all(k in tensordict.keys(True, True) for k in self.out_keys):
             return tensordict
         in_key = self.in_keys[0]
         obs = tensordict.get(in_key, None)
@@ -301,8 +313,6 @@ class MCNNActor(TensorDictSequential):
         in_key: observation key.
         out_key: action key.
         memory_key: prefix of the memory keys.
-        reuse_memory_keys: use memory keys already in the input (precomputed by a
-            ``MemoryTransform``) instead of searching again.
 
     Examples:
         >>> import torch
@@ -331,7 +341,6 @@ class MCNNActor(TensorDictSequential):
         in_key: NestedKey = "observation",
         out_key: NestedKey = "action",
         memory_key: NestedKey = "memory",
-        reuse_memory_keys: bool = False,
     ):
         if not isinstance(memory_bank, MemoryBank):
             raise TypeError(f"MCNNActor needs a MemoryBank, got {type(memory_bank).__name__}.")
@@ -350,7 +359,7 @@ class MCNNActor(TensorDictSequential):
                 f"action bounds have shape {tuple(scaler.low.shape)} but the memories hold actions of size {action_dim}."
             )
         norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
-        lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, reuse=reuse_memory_keys)
+        lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key)
         scaler_obs = ObservationScaler(memory_bank.loc, memory_bank.scale, in_key=in_key, out_key=norm_key)
         net = _wrap_backbone(backbone, obs_dim, action_dim, num_cells, norm_key, raw_key)
         blend = MCNNBlend(

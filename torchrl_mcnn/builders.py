@@ -463,7 +463,8 @@ def neural_gas(
         progress: show a tqdm bar.
         return_info: also return a dict with ``error`` (per-node accumulated error),
             ``mean_distance`` (mean sample-to-``s1`` distance during the epoch, neupy's
-            return value), ``num_edges`` and ``chunk_size``.
+            return value), ``num_edges`` (alive edges at the end), ``neighbour_pulls`` (total
+            neighbour updates), ``chunk_size`` and ``search``.
 
     Returns:
         ``(K, D)`` node positions (and the info dict if ``return_info``).
@@ -504,6 +505,7 @@ def neural_gas(
     )
     error = torch.zeros(k, dtype=torch.float64)
     total_dist = 0.0
+    total_pulls = 0
     graph = _EdgeGraph(k, max_edge_age)
     log_keep_w = math.log1p(-step)
     log_keep_n = math.log1p(-neighbour_step)
@@ -528,6 +530,7 @@ def neural_gas(
             pull_sample, pull_node = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         # positions: ordered per-node aggregation of all pulls of this chunk
         nb_s = torch.from_numpy(pull_sample)
+        total_pulls += pull_sample.shape[0]
         nb_n = torch.from_numpy(pull_node)
         new_pos, touched = _aggregate_pulls(nodes, xs, s1, nb_s, nb_n, log_keep_w, log_keep_n)
         if index is not None:
@@ -539,6 +542,7 @@ def neural_gas(
         "error": error.float(),
         "mean_distance": total_dist / n,
         "num_edges": num_edges,
+        "neighbour_pulls": total_pulls,
         "chunk_size": chunk,
         "search": mode,
     }

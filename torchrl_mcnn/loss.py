@@ -26,7 +26,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _reduce
 
 from torchrl_mcnn.actor import MCNNActor
-from torchrl_mcnn.functional import beta_schedule
+from torchrl_mcnn.functional import beta_schedule, squash
 
 __all__ = ["MCNNLoss"]
 
@@ -54,6 +54,13 @@ class MCNNLoss(LossModule):
         beta: the starting (or constant) beta, default 0.99.
         beta_warmup_steps: length of the annealing (official: 100).
         normalize_actions: compare actions in normalized ``[-1, 1]`` units (default) or env units.
+        train_on: ``"blend"`` (default, the paper): the MSE is on the blended MCNN action, so the
+            network learns what the memories leave over. ``"network"``: the MSE is on the bounded
+            network alone, ``L * squash(g(s))`` (it learns a full policy, as MLP-BC does) while
+            the memories blend in at inference only. This is the "interpolating" variant.
+        reuse_memory_keys: use the nearest-memory keys already in the batch (written once for
+            the whole dataset by a :class:`~torchrl_mcnn.transform.MemoryTransform`) instead of
+            searching the bank at every step. Only the loss's own forward reuses them.
     """
 
     @dataclass
@@ -87,6 +94,8 @@ class MCNNLoss(LossModule):
         beta: float = 0.99,
         beta_warmup_steps: int = 100,
         normalize_actions: bool = True,
+        train_on: Literal["blend", "network"] = "blend",
+        reuse_memory_keys: bool = False,
     ):
         if not isinstance(actor_network, MCNNActor):
             raise TypeError(
@@ -96,6 +105,8 @@ class MCNNLoss(LossModule):
             raise ValueError(f"Unsupported loss_function {loss_function!r}; use 'l2', 'l1' or 'smooth_l1'.")
         if beta_schedule not in ("official", "constant", "zero"):
             raise ValueError(f"Unknown beta_schedule {beta_schedule!r}; use 'official', 'constant' or 'zero'.")
+        if train_on not in ("blend", "network"):
+            raise ValueError(f"Unknown train_on {train_on!r}; use 'blend' or 'network'.")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"Unknown reduction {reduction!r}; use 'mean', 'sum' or 'none'.")
         super().__init__()
@@ -107,6 +118,8 @@ class MCNNLoss(LossModule):
         self.beta = float(beta)
         self.beta_warmup_steps = int(beta_warmup_steps)
         self.normalize_actions = normalize_actions
+        self.train_on = train_on
+        self.reuse_memory_keys = reuse_memory_keys
         # the step of the beta schedule, saved in the state_dict so a resumed run continues it
         self.register_buffer("step", torch.zeros((), dtype=torch.long))
 
@@ -154,9 +167,13 @@ class MCNNLoss(LossModule):
         beta = self.current_beta() if training else 0.0
         blend = self.actor_network.blend
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            with blend.beta_context(beta):
+            with blend.beta_context(beta), self.actor_network.lookup.reuse_context(self.reuse_memory_keys):
                 out = self.actor_network(tensordict)
-        pred = out.get(blend.out_keys[0])
+        if self.train_on == "network":
+            raw = out.get(blend.in_keys[2])
+            pred = blend.action_scaler.unnormalize(blend.lipschitz * squash(raw, blend.squash, beta))
+        else:
+            pred = out.get(blend.out_keys[0])
         if pred.shape != expert.shape:
             raise ValueError(
                 f"MCNNLoss: the actor's action has shape {tuple(pred.shape)} but the expert action {action_key!r} "

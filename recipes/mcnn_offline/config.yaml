@@ -1,0 +1,61 @@
+# Offline MCNN recipe (TorchRL sota-implementations style). One-line run:
+#   python recipes/mcnn_offline/train.py task=door-human method=mcnn
+# Any key can be overridden on the command line (hydra syntax), e.g. optim.steps=20000 memory.lamda=1.
+task: door-human          # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
+method: mcnn              # mcnn | mlp_bc | mcnn_interp | mlp_bc_oversample | nn1 | vinn
+download: false           # for a remote Minari id, when online
+num_episodes: null        # keep the first N episodes (e.g. 5, 10, 25, 100 expert demos)
+num_steps: null           # or keep the first N transitions (PointMaze: 10000, 100000, 1000000)
+build: {}                 # passed to the dataset builder when the local dataset is missing
+seed: 0
+device: cpu
+
+memory:                   # the paper's fixed setting
+  builder: neural_gas     # neural_gas | kmeans | random
+  fraction: 0.1
+  lamda: 10.0
+  lipschitz: 1.0
+  distance_space: normalized
+  squash: hard            # hard (annealed leaky clip) | leaky | tanh
+  beta_schedule: official # official | constant | zero
+  beta: 0.99
+
+interp:                   # mcnn_interp: the network is a full BC policy, memories blend in at inference
+  builder: random
+  fraction: 1.0
+  lamda: 1.0
+
+oversample:               # mlp_bc_oversample: the rebuttal baseline
+  k: 5
+
+network:
+  num_cells: [256, 256]
+
+optim:
+  lr: 3.0e-4
+  batch_size: 256
+  steps: 20000
+
+eval:
+  interval: 5000
+  episodes: 20
+  seed: 1000              # episode seeds are seed, seed+1, ...: the same for every method
+  final_episodes: 50
+
+logger:
+  backend: csv            # csv | tensorboard | wandb | "" (off)
+  exp_name: mcnn
+  project: torchrl-mcnn
+  mode: offline
+
+checkpoint:
+  interval: 2000
+  resume: true
+
+run_dir: null             # default: outputs/<task>/<method>/seed<seed>
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

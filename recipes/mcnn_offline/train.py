@@ -1,0 +1,85 @@
+"""Offline MCNN (and baselines) on one task: train, evaluate, log, checkpoint.
+
+    python recipes/mcnn_offline/train.py task=door-human method=mcnn optim.steps=20000
+
+Reads top to bottom: data -> policy and loss -> replay buffer -> training loop with periodic
+evaluation -> final evaluation. A run stopped with Ctrl-C (or killed with SIGTERM) writes a
+checkpoint and resumes from it on the next identical command, with no lost or repeated steps.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import utils  # noqa: E402
+
+logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+log = logging.getLogger("mcnn_offline")
+
+
+def run(cfg) -> dict:
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    torch.manual_seed(cfg["seed"])
+    run_dir = Path(cfg["run_dir"] or f"outputs/{cfg['task']}/{cfg['method']}/seed{cfg['seed']}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
+
+    # 1. data: a local Minari dataset (built here if it is a project dataset)
+    ds = utils.make_dataset(cfg)
+
+    # 2. policy and loss
+    policy, loss, bank = utils.make_policy(cfg["method"], ds, cfg, seed=cfg["seed"])
+    logger = utils.make_logger(cfg, run_dir)
+
+    def log_fn(values: dict, step: int) -> None:
+        if logger is not None:
+            for k, v in values.items():
+                logger.log_scalar(f"train/{k}", v, step=step)
+
+    def eval_fn(step: int) -> dict:
+        result, diag = utils.run_eval(policy, ds, cfg["eval"]["episodes"], cfg["eval"]["seed"])
+        record = {**utils.summarize(result), **diag}
+        if logger is not None:
+            for k in ("normalized_mean", "success_rate", "return_mean", *diag):
+                logger.log_scalar(f"eval/{k}", record[k], step=step)
+        log.info("step %d: normalized %.1f success %.2f %s", step, record["normalized_mean"], record["success_rate"], diag)
+        return record
+
+    # 3. training (nothing to train for 1-NN and VINN)
+    history = []
+    if loss is not None:
+        rb = utils.make_replay_buffer(ds, cfg, cfg["method"], bank=bank, seed=cfg["seed"])
+        history = utils.train_policy(
+            policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
+            checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=cfg["eval"]["interval"],
+            log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"],
+        )
+
+    # 4. final evaluation on the shared episode seeds
+    result, diag = utils.run_eval(policy, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"])
+    final = {**utils.summarize(result), **diag, "history": history}
+    (run_dir / "final.json").write_text(json.dumps(final, indent=2))
+    if logger is not None:
+        logger.log_scalar("final/normalized_mean", final["normalized_mean"], step=cfg["optim"]["steps"])
+    log.info(
+        "final: %s %s normalized %.1f success %.2f (%d episodes) -> %s",
+        cfg["task"], cfg["method"], final["normalized_mean"], final["success_rate"], result.episodes, run_dir,
+    )
+    return final
+
+
+@hydra.main(config_path=".", config_name="config", version_base=None)
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

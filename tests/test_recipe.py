@@ -1,0 +1,92 @@
+"""The offline recipe end to end on real data, and its checkpoint/resume path."""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "mcnn_offline"
+sys.path.insert(0, str(RECIPE))
+import train  # noqa: E402
+import utils  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def datasets_path(tmp_path_factory, shared_dir):
+    import os
+
+    path = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def _cfg(tmp_path, **over):
+    cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.update(
+        task="door-human", run_dir=str(tmp_path / "run"), progress=False,
+        optim={"lr": 3e-4, "batch_size": 64, "steps": 60},
+        eval={"interval": 30, "episodes": 1, "seed": 1000, "final_episodes": 2},
+        checkpoint={"interval": 20, "resume": True},
+        logger={"backend": "csv", "exp_name": "t"},
+    )
+    cfg["memory"]["builder"] = "kmeans"
+    for k, v in over.items():
+        cfg[k] = v
+    return cfg
+
+
+@pytest.mark.parametrize("method", ["mcnn", "mlp_bc", "nn1"])
+def test_recipe_runs_end_to_end(datasets_path, tmp_path, method):
+    final = train.run(_cfg(tmp_path, method=method))
+    saved = json.loads((tmp_path / "run" / "final.json").read_text())
+    assert saved["episodes"] == 2 and saved["seeds"] == [1000, 1001]
+    assert saved["normalized_mean"] == pytest.approx(final["normalized_mean"])
+    if method == "mcnn":
+        assert len(saved["history"]) == 2 and 0 < saved["w_train_mean"] <= 1
+        assert {"w_eval_mean", "w_eval_gt_001", "w_eval_gt_05", "d_eval_median"} <= set(saved)
+        assert list((tmp_path / "run").rglob("*.csv"))  # the CSV logger wrote scalars
+
+
+def test_resume_takes_exactly_the_same_steps(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path)
+    ds = utils.make_dataset(cfg)
+
+    def fresh():
+        torch.manual_seed(0)
+        policy, loss, bank = utils.make_policy("mcnn", ds, cfg, seed=0)
+        return policy, loss, utils.make_replay_buffer(ds, cfg, "mcnn", bank=bank)
+
+    kw = dict(steps=50, lr=3e-4, checkpoint_interval=10, progress=False)
+    policy_a, loss_a, rb_a = fresh()
+    torch.manual_seed(123)
+    utils.train_policy(policy_a, loss_a, rb_a, run_dir=tmp_path / "a", **kw)
+
+    policy_b, loss_b, rb_b = fresh()
+    torch.manual_seed(123)
+    utils.train_policy(policy_b, loss_b, rb_b, run_dir=tmp_path / "b", max_steps_this_call=23, **kw)
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["step"] == 23
+    torch.manual_seed(999)  # whatever happens in between, the checkpoint restores the RNG
+    policy_c, loss_c, rb_c = fresh()
+    utils.train_policy(policy_c, loss_c, rb_c, run_dir=tmp_path / "b", **kw)
+    assert int(loss_c.step) == int(loss_a.step) == 50
+    for (k, a), (_, c) in zip(policy_a.state_dict().items(), policy_c.state_dict().items(), strict=True):
+        assert torch.equal(a, c), k
+
+
+def test_unknown_method_and_task(datasets_path, tmp_path):
+    with pytest.raises(ValueError, match="Unknown method 'gail'"):
+        utils.make_policy("gail", None, {}, seed=0)
+    with pytest.raises(FileNotFoundError, match="nope/none-v0"):
+        utils.make_dataset(_cfg(tmp_path, task="nope/none-v0"))
