@@ -121,7 +121,9 @@ def planner_section(episodes: int, seed: int) -> dict[str, Any]:
 
         noisy_ret, noisy_succ = evaluate_policy(env, noisy, episodes, seed=seed, reset_fn=planner.reset)
         env.action_space.seed(seed)
-        rand_ret, rand_succ = evaluate_policy(env, lambda obs: env.action_space.sample(), episodes, seed=seed)
+        rand_ret, rand_succ = evaluate_policy(
+            env, lambda obs, space=env.action_space: space.sample(), episodes, seed=seed
+        )
         env.close()
         lo, hi = float(rand_ret.mean()), float(plan_ret.mean())
         out[size] = {
@@ -153,8 +155,20 @@ def expert_section(episodes: int, seed: int, shared: Path) -> dict[str, Any]:
     for task in ("pen", "door"):
         for mode in ("mean", "sample"):
             t0 = time.perf_counter()
-            res = evaluate_dapg_policy(task, episodes=episodes, mode=mode, seed=seed, shared_data=shared, progress=False)
-            row = {k: res[k] for k in ("episodes", "horizon", "mean_return", "std_return", "normalized_score", "success_rate")}
+            res = evaluate_dapg_policy(
+                task, episodes=episodes, mode=mode, seed=seed, shared_data=shared, progress=False
+            )
+            row = {
+                k: res[k]
+                for k in (
+                    "episodes",
+                    "horizon",
+                    "mean_return",
+                    "std_return",
+                    "normalized_score",
+                    "success_rate",
+                )
+            }
             row["seconds"] = time.perf_counter() - t0
             out[f"{task}-{mode}"] = row
             _log(
@@ -175,7 +189,12 @@ def dataset_row(name: str, args: argparse.Namespace, root: Path, shared: Path | 
     elif name == "door-human":
         kwargs = {"shared_data": shared, "seed": args.seed, "progress": False}
     else:
-        kwargs = {"num_episodes": args.adroit_episodes, "seed": args.seed, "shared_data": shared, "progress": False}
+        kwargs = {
+            "num_episodes": args.adroit_episodes,
+            "seed": args.seed,
+            "shared_data": shared,
+            "progress": False,
+        }
     _log(f"{name}: building ({ {k: v for k, v in kwargs.items() if k != 'shared_data'} })")
     t0 = time.perf_counter()
     ds = build_dataset(name, **kwargs)
@@ -210,7 +229,9 @@ def dataset_row(name: str, args: argparse.Namespace, root: Path, shared: Path | 
     lengths = torch.bincount(ep, minlength=n_ep).numpy()
     row["episode_mean_length"] = float(lengths.mean())
     row["episode_mean_return"] = float(returns.mean())
-    row["episode_normalized"] = float(normalized_score(task, returns.mean(), ref_min=ref_min, ref_max=ref_max))
+    row["episode_normalized"] = float(
+        normalized_score(task, returns.mean(), ref_min=ref_min, ref_max=ref_max)
+    )
     if task.family == "adroit":
         row["episode_success_rate"] = meta.get("dataset_success_rate")
     if (lengths > task.horizon).any():
@@ -224,7 +245,9 @@ def dataset_row(name: str, args: argparse.Namespace, root: Path, shared: Path | 
 
     if args.eval_episodes > 0:
         nn1 = NearestNeighborActor(td["observation"], td["action"])
-        res = evaluate(nn1, task, episodes=args.eval_episodes, seed=args.seed, ref_min=ref_min, ref_max=ref_max)
+        res = evaluate(
+            nn1, task, episodes=args.eval_episodes, seed=args.seed, ref_min=ref_min, ref_max=ref_max
+        )
         row["nn1"] = {
             "episodes": res.episodes,
             "mean_return": res.mean_return,
@@ -258,13 +281,23 @@ def dataset_row(name: str, args: argparse.Namespace, root: Path, shared: Path | 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="PointMaze dataset size (default 1M)")
-    p.add_argument("--adroit-episodes", type=int, default=DEFAULTS["adroit_episodes"], help="pen/door-expert episodes")
-    p.add_argument("--eval-episodes", type=int, default=DEFAULTS["eval_episodes"], help="1-NN evaluation episodes (0: skip)")
+    p.add_argument(
+        "--adroit-episodes", type=int, default=DEFAULTS["adroit_episodes"], help="pen/door-expert episodes"
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=DEFAULTS["eval_episodes"],
+        help="1-NN evaluation episodes (0: skip)",
+    )
     p.add_argument("--planner-episodes", type=int, default=DEFAULTS["planner_episodes"])
     p.add_argument("--expert-episodes", type=int, default=DEFAULTS["expert_episodes"])
     p.add_argument("--seed", type=int, default=0, help="dataset and evaluation seed")
     p.add_argument(
-        "--only", nargs="+", choices=["planner", "experts", "datasets"], default=["planner", "experts", "datasets"]
+        "--only",
+        nargs="+",
+        choices=["planner", "experts", "datasets"],
+        default=["planner", "experts", "datasets"],
     )
     p.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=None, help="default: all six")
     p.add_argument(
@@ -274,7 +307,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         help="torch intra-op threads (default 1: on a loaded 2-core machine the 2-thread OpenMP "
         "kernels of a per-step 1-NN lookup are far slower than one thread)",
     )
-    p.add_argument("--workdir", default=None, help="where the temporary MINARI_DATASETS_PATH goes (default: $TMPDIR)")
+    p.add_argument(
+        "--workdir", default=None, help="where the temporary MINARI_DATASETS_PATH goes (default: $TMPDIR)"
+    )
     p.add_argument("--keep", action="store_true", help="keep the built datasets (prints where)")
     p.add_argument("--out", default=None, help="JSON output (default: see the module docstring)")
     return p.parse_args(argv)
@@ -284,7 +319,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = _parse(argv)
     torch.set_num_threads(args.threads)
     full = all(getattr(args, k) == v for k, v in DEFAULTS.items())
-    out_path = Path(args.out) if args.out else RESULTS / ("data_sanity.json" if full else "data_sanity_quick.json")
+    out_path = (
+        Path(args.out) if args.out else RESULTS / ("data_sanity.json" if full else "data_sanity_quick.json")
+    )
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
         shared: Path | None = shared_data_dir()

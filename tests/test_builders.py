@@ -38,7 +38,9 @@ def trajectory(n: int = 2000, dim: int = 6, seed: int = 0) -> torch.Tensor:
     t = torch.linspace(0, 1, n // episodes).view(1, -1, 1)
     freq = torch.rand(episodes, 1, dim, generator=g) * 4 + 1
     phase = torch.rand(episodes, 1, dim, generator=g) * 6.28
-    x = torch.sin(2 * math.pi * freq * t + phase) + 0.01 * torch.randn(episodes, n // episodes, dim, generator=g)
+    x = torch.sin(2 * math.pi * freq * t + phase) + 0.01 * torch.randn(
+        episodes, n // episodes, dim, generator=g
+    )
     return x.reshape(-1, dim)
 
 
@@ -85,7 +87,9 @@ def reference_gng(x, start, order, step=0.2, nstep=0.05, max_age=100, decay=0.99
 def test_neural_gas_chunk_1_matches_sequential_reference(max_age):
     x = gaussian_mixture(600, 3, seed=1)
     k = 12
-    nodes, info = neural_gas(x, k, seed=3, chunk_size=1, search="exact", max_edge_age=max_age, return_info=True)
+    nodes, info = neural_gas(
+        x, k, seed=3, chunk_size=1, search="exact", max_edge_age=max_age, return_info=True
+    )
     gen = torch.Generator().manual_seed(3)
     start = torch.randperm(x.shape[0], generator=gen)[:k]
     order = torch.randperm(x.shape[0], generator=gen)
@@ -255,7 +259,9 @@ def test_snap_resolves_collisions_greedily():
 def test_ivf_recall_against_exact():
     base = zscore(gaussian_mixture(20000, 8, clusters=30))
     g = torch.Generator().manual_seed(1)
-    queries = base[torch.randperm(base.shape[0], generator=g)[:1000]] + 0.05 * torch.randn(1000, 8, generator=g)
+    queries = base[torch.randperm(base.shape[0], generator=g)[:1000]] + 0.05 * torch.randn(
+        1000, 8, generator=g
+    )
     index = IVFIndex(base.clone(), generator=g)
     idx, dist = index.search(queries, k=2, nprobe=8)
     eidx, edist = nearest_neighbors(queries, base, 2)

@@ -21,6 +21,7 @@ DOCTEST_MODULES = [
     "torchrl_mcnn.baselines",
     "torchrl_mcnn.tasks",
     "torchrl_mcnn.data.flatten",
+    "torchrl_mcnn.data.registry",
 ]
 
 
@@ -28,9 +29,19 @@ def _python_blocks(path: Path) -> list[str]:
     return re.findall(r"```python\n(.*?)```", path.read_text(), flags=re.S)
 
 
-@pytest.mark.parametrize("block", _python_blocks(ROOT / "README.md"))
-def test_readme_python_blocks_run(block):
-    exec(compile(block, "README.md", "exec"), {"__name__": "__readme__"})
+DOC_BLOCKS = [
+    pytest.param(block, id=f"{path.name}-{i}")
+    for path in [ROOT / "README.md", ROOT / "docs" / "getting_started.md"]
+    for i, block in enumerate(_python_blocks(path))
+    if "download=True" not in block  # needs internet
+]
+
+
+@pytest.mark.parametrize("block", DOC_BLOCKS)
+def test_doc_python_blocks_run(block, tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block, "doc", "exec"), {"__name__": "__doc_block__"})
 
 
 @pytest.mark.parametrize("name", DOCTEST_MODULES)

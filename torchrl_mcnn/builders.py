@@ -28,6 +28,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import warnings
@@ -62,6 +63,20 @@ _BLOCK_ELEMENTS = 1 << 21
 
 
 # ---------------------------------------------------------------------------------------- helpers
+@contextlib.contextmanager
+def _num_threads(n: int | None):
+    """Temporarily sets torch's intra-op threads (``None``: unchanged)."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _progress(iterable, total: int, desc: str, enabled: bool):
     if not enabled:
         return iterable
@@ -74,7 +89,9 @@ def _to_2d_float(x: Any, name: str) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.ascontiguousarray(x))
     if not isinstance(x, torch.Tensor):
-        raise TypeError(f"build_memories: {name} must be a torch.Tensor or numpy array, got {type(x).__name__}.")
+        raise TypeError(
+            f"build_memories: {name} must be a torch.Tensor or numpy array, got {type(x).__name__}."
+        )
     if x.ndim != 2:
         raise ValueError(
             f"build_memories: {name} must be 2-D (N, features); got shape {tuple(x.shape)}. "
@@ -268,16 +285,11 @@ class IVFIndex:
         kk = k
         cand_d = torch.full((n * nprobe, kk), math.inf, dtype=queries.dtype)
         cand_i = torch.zeros((n * nprobe, kk), dtype=torch.long)
-        qs = 0
         res, res_sq, boff, bcnt = self._res, self._res_sq, self._boffsets, self._bcounts
         # The per-cell products are tiny: one thread avoids the thread-pool handshake per op,
         # which dominates (and degrades badly when the cores are shared).
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        with _num_threads(1):
             self._scan_cells(qcounts, qres, res, res_sq, boff, bcnt, cand_d, cand_i, kk)
-        finally:
-            torch.set_num_threads(threads)
         cand_d += qres_sq.unsqueeze(1)
         # back to query-major order: (n, nprobe * kk)
         full_d = torch.empty_like(cand_d)
@@ -372,8 +384,9 @@ def snap_to_data(
         li, ld = nearest_neighbors(centers[left], data[free], k_round)
         before = left.numel()
         _greedy_assign(free[li], ld, left, result, used)
-        if rounds == 1 or rounds % 10 == 0:
-            logger.debug("snap_to_data: round %d resolved %d/%d collisions", rounds, before, before)
+        logger.debug(
+            "snap_to_data: collision round %d resolved %d/%d", rounds, before - int((result < 0).sum()), before
+        )
     logger.debug("snap_to_data: %d centers snapped (%d collision rounds)", k_centers, rounds)
     return result
 
@@ -500,7 +513,12 @@ def neural_gas(
     order = torch.randperm(n, generator=gen)
     index = IVFIndex(nodes, generator=gen) if (mode == "ivf" and k > 1) else None
     logger.info(
-        "neural_gas: N=%d D=%d K=%d chunk=%d search=%s%s", n, d, k, chunk, mode,
+        "neural_gas: N=%d D=%d K=%d chunk=%d search=%s%s",
+        n,
+        d,
+        k,
+        chunk,
+        mode,
         f" (nlist={index.nlist}, nprobe={nprobe})" if index is not None else "",
     )
     error = torch.zeros(k, dtype=torch.float64)
@@ -510,33 +528,35 @@ def neural_gas(
     log_keep_w = math.log1p(-step)
     log_keep_n = math.log1p(-neighbour_step)
     n_chunks = (n + chunk - 1) // chunk
-    for ci in _progress(range(n_chunks), n_chunks, "neural gas", progress):
-        sample_ids = order[ci * chunk : (ci + 1) * chunk]
-        xs = x[sample_ids]
-        c = xs.shape[0]
-        kq = min(2, k)
-        nn_idx, nn_dist = _knn(xs, nodes, kq, mode, index, nprobe)
-        s1 = nn_idx[:, 0]
-        d1 = nn_dist[:, 0]
-        total_dist += float(d1.sum())
-        # errors: sample p adds d then all errors decay (c - p) times before the chunk ends
-        error.mul_(error_decay**c)
-        pos = torch.arange(c, dtype=torch.float64)
-        error.index_add_(0, s1, d1.double() * torch.pow(error_decay, (c - pos)))
-        # graph, in sample order
-        if k > 1:
-            pull_sample, pull_node = graph.chunk(s1.numpy(), nn_idx[:, 1].numpy())
-        else:
-            pull_sample, pull_node = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        # positions: ordered per-node aggregation of all pulls of this chunk
-        nb_s = torch.from_numpy(pull_sample)
-        total_pulls += pull_sample.shape[0]
-        nb_n = torch.from_numpy(pull_node)
-        new_pos, touched = _aggregate_pulls(nodes, xs, s1, nb_s, nb_n, log_keep_w, log_keep_n)
-        if index is not None:
-            index.update(touched, new_pos)  # writes into `nodes` (shared storage)
-        else:
-            nodes[touched] = new_pos
+    # small chunks are many tiny ops: one thread avoids the per-op thread-pool handshake
+    with _num_threads(1 if chunk < 1024 else None):
+        for ci in _progress(range(n_chunks), n_chunks, "neural gas", progress):
+            sample_ids = order[ci * chunk : (ci + 1) * chunk]
+            xs = x[sample_ids]
+            c = xs.shape[0]
+            kq = min(2, k)
+            nn_idx, nn_dist = _knn(xs, nodes, kq, mode, index, nprobe)
+            s1 = nn_idx[:, 0]
+            d1 = nn_dist[:, 0]
+            total_dist += float(d1.sum())
+            # errors: sample p adds d then all errors decay (c - p) times before the chunk ends
+            error.mul_(error_decay**c)
+            pos = torch.arange(c, dtype=torch.float64)
+            error.index_add_(0, s1, d1.double() * torch.pow(error_decay, (c - pos)))
+            # graph, in sample order
+            if k > 1:
+                pull_sample, pull_node = graph.chunk(s1.numpy(), nn_idx[:, 1].numpy())
+            else:
+                pull_sample, pull_node = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+            # positions: ordered per-node aggregation of all pulls of this chunk
+            nb_s = torch.from_numpy(pull_sample)
+            total_pulls += pull_sample.shape[0]
+            nb_n = torch.from_numpy(pull_node)
+            new_pos, touched = _aggregate_pulls(nodes, xs, s1, nb_s, nb_n, log_keep_w, log_keep_n)
+            if index is not None:
+                index.update(touched, new_pos)  # writes into `nodes` (shared storage)
+            else:
+                nodes[touched] = new_pos
     num_edges = graph.num_edges
     info = {
         "error": error.float(),
@@ -546,8 +566,11 @@ def neural_gas(
         "chunk_size": chunk,
         "search": mode,
     }
-    logger.info("neural_gas: done, mean sample-node distance %.4f, %d edges", info["mean_distance"], num_edges)
+    logger.info(
+        "neural_gas: done, mean sample-node distance %.4f, %d edges", info["mean_distance"], num_edges
+    )
     return (nodes, info) if return_info else nodes
+
 
 def _aggregate_pulls(
     nodes: torch.Tensor,
@@ -817,7 +840,9 @@ def kmeans(
         counts = torch.bincount(assign, minlength=k)
         nonempty = counts > 0
         centers[nonempty] = sums[nonempty] / counts[nonempty].unsqueeze(1).float()
-        logger.debug("kmeans: iteration %d mean distance %.5f, %d empty", it, mean_dist, int((~nonempty).sum()))
+        logger.debug(
+            "kmeans: iteration %d mean distance %.5f, %d empty", it, mean_dist, int((~nonempty).sum())
+        )
         if prev < math.inf and (prev - mean_dist) <= tol * prev:
             break
         prev = mean_dist
@@ -884,11 +909,15 @@ def build_memories(
             f"build_memories: {n} observations but {act.shape[0]} actions; they must pair up row by row."
         )
     if n == 0:
-        raise ValueError("build_memories: the dataset is empty (0 observations); nothing to build memories from.")
+        raise ValueError(
+            "build_memories: the dataset is empty (0 observations); nothing to build memories from."
+        )
     for name, t in (("observations", obs), ("actions", act)):
         if not torch.isfinite(t).all():
             bad = (~torch.isfinite(t)).nonzero()[0].tolist()
-            raise ValueError(f"build_memories: {name} contain NaN or inf (first at index {bad}); clean the dataset first.")
+            raise ValueError(
+                f"build_memories: {name} contain NaN or inf (first at index {bad}); clean the dataset first."
+            )
     if num_memories is not None:
         if isinstance(num_memories, bool) or int(num_memories) != num_memories:
             raise ValueError(f"build_memories: num_memories must be an integer, got {num_memories!r}.")
@@ -910,7 +939,9 @@ def build_memories(
 
     if method == "random":
         if method_kwargs:
-            raise TypeError(f"build_memories: method 'random' takes no extra arguments, got {sorted(method_kwargs)}.")
+            raise TypeError(
+                f"build_memories: method 'random' takes no extra arguments, got {sorted(method_kwargs)}."
+            )
         gen = torch.Generator().manual_seed(seed)
         idx = torch.randperm(n, generator=gen)[:k]
     else:
@@ -924,6 +955,11 @@ def build_memories(
             centers, z, search=search, nprobe=nprobe, generator=torch.Generator().manual_seed(seed + 1)
         )
     return MemoryBank.from_tensors(
-        obs[idx], act[idx], indices=idx, loc=loc.to(obs.dtype), scale=scale.to(obs.dtype),
-        distance_space=distance_space, eps=eps,
+        obs[idx],
+        act[idx],
+        indices=idx,
+        loc=loc.to(obs.dtype),
+        scale=scale.to(obs.dtype),
+        distance_space=distance_space,
+        eps=eps,
     )

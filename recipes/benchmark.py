@@ -1,0 +1,494 @@
+"""The benchmark runner: methods x tasks x dataset sizes x seeds, paired eval seeds, docs/results.md.
+
+    python recipes/benchmark.py --grid main --workers 2          # the full grid (about 3 h here)
+    python recipes/benchmark.py --grid ablations --workers 2
+    python recipes/benchmark.py --quick                          # a small grid for trying things
+    python recipes/benchmark.py --report-only                    # rewrite docs/results.md from the cache
+
+Every finished job is appended to a JSONL cache (``benchmarks/results/grid.jsonl`` by default),
+so an interrupted run continues where it stopped and the report is rebuilt from what is there.
+
+Methods: ``mcnn`` (the paper's fixed setting: 10% neural-gas memories, lambda 10, L 1, hard
+clip with the annealed beta), ``mlp_bc`` (the same MLP, tanh head), ``nn1`` (1-NN), ``vinn``
+(k = 10) and ``mcnn_interp`` (the variant: all dataset points as memories, the MLP-BC network as
+the network part, lambda chosen per training seed on *validation* episode seeds from
+``INTERP_LAMBDAS``; lambda = 0 is exactly 1-NN and lambda = 1e9 is MLP-BC). Every method of
+a cell is evaluated on the same eval episode seeds, so the comparisons are paired.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata as md
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes" / "mcnn_offline"))
+
+log = logging.getLogger("benchmark")
+
+EVAL_SEED = 10_000  # eval episodes: EVAL_SEED, EVAL_SEED + 1, ...
+VAL_SEED = 50_000  # validation episodes (for choosing the variant's lambda), disjoint from eval
+INTERP_LAMBDAS = [0.0, 0.3, 1.0, 3.0, 10.0, 1e9]  # 0: 1-NN exactly; 1e9: MLP-BC (except at exact data points)
+
+ADROIT_SIZES = [5, 10, 25, 100]
+MAZE_SIZES = [10_000, 100_000, 1_000_000]
+
+
+def _cells(grid: str, quick: bool) -> list[dict]:
+    if quick:
+        return [
+            {"task": "door-expert", "num_episodes": 5},
+            {"task": "door-expert", "num_episodes": 25},
+            {"task": "pointmaze-umaze", "num_steps": 10_000},
+        ]
+    if grid == "ablations":
+        return [{"task": "door-expert", "num_episodes": 10}]
+    cells = [{"task": "door-human", "num_episodes": None}]
+    for task in ("door-expert", "pen-expert"):
+        cells += [{"task": task, "num_episodes": n} for n in ADROIT_SIZES]
+    for task in ("pointmaze-umaze", "pointmaze-medium"):
+        cells += [{"task": task, "num_steps": n} for n in MAZE_SIZES]
+    return cells
+
+
+def _ablation_configs() -> list[tuple[str, str, dict]]:
+    """(table, label, overrides of the mcnn config)."""
+    out = []
+    for f in (0.025, 0.05, 0.1, 0.2, 1.0):
+        out.append(("memory fraction", f"{100 * f:g}%", {"memory.fraction": f}))
+    for b in ("neural_gas", "kmeans", "random"):
+        out.append(("builder", b, {"memory.builder": b}))
+    for lam in (0.3, 1.0, 10.0, 100.0):
+        out.append(("lambda", f"{lam:g}", {"memory.lamda": lam}))
+    out.append(("clip during training", "hard (annealed beta, paper)", {}))
+    out.append(("clip during training", "leaky (beta=0.5 throughout)", {"memory.beta_schedule": "constant", "memory.beta": 0.5}))
+    out.append(("clip during training", "tanh", {"memory.squash": "tanh", "memory.beta_schedule": "zero"}))
+    for k in (1, 5, 10):
+        out.append(("MLP-BC with memories oversampled", f"k={k}", {"method": "mlp_bc_oversample", "oversample.k": k}))
+    return out
+
+
+def _base_cfg(args) -> dict:
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "recipes" / "mcnn_offline" / "config.yaml").read_text())
+    cfg.pop("hydra", None)
+    cfg["optim"]["steps"] = args.steps
+    cfg["progress"] = False
+    cfg["logger"]["backend"] = ""
+    cfg["checkpoint"]["interval"] = 0
+    cfg["build"] = {}
+    return cfg
+
+
+def _set(cfg: dict, dotted: str, value) -> None:
+    node = cfg
+    *path, last = dotted.split(".")
+    for p in path:
+        node = node[p]
+    node[last] = value
+
+
+def _jobs(args) -> list[dict]:
+    jobs = []
+    grids = ["main", "ablations"] if args.grid == "all" else [args.grid]
+    for grid in grids:
+        for cell in _cells(grid, args.quick):
+            if grid == "ablations":
+                for table, label, over in _ablation_configs():
+                    method = over.get("method", "mcnn")
+                    for seed in args.seeds[: args.ablation_seeds]:
+                        jobs.append(dict(grid=grid, cell=cell, method=method, seed=seed, table=table, label=label,
+                                         overrides={k: v for k, v in over.items() if k != "method"},
+                                         episodes=args.ablation_episodes))
+                continue
+            episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+            for method in ("nn1", "vinn"):
+                jobs.append(dict(grid=grid, cell=cell, method=method, seed=0, episodes=episodes, overrides={}))
+            for seed in args.seeds:
+                for method in ("mlp_bc", "mcnn"):  # mlp_bc jobs also produce mcnn_interp
+                    jobs.append(dict(grid=grid, cell=cell, method=method, seed=seed, episodes=episodes, overrides={}))
+    for j in jobs:
+        j["steps"] = args.steps
+        j["val_episodes"] = args.val_episodes
+        j["key"] = json.dumps(
+            {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps")}, sort_keys=True
+        )
+    return jobs
+
+
+# ----------------------------------------------------------------------------- one job
+_DATA_CACHE: dict = {}
+
+
+def _dataset(cfg):
+    import utils
+
+    key = (cfg["task"], cfg.get("num_episodes"), cfg.get("num_steps"))
+    if key not in _DATA_CACHE:
+        _DATA_CACHE.clear()
+        _DATA_CACHE[key] = utils.make_dataset(cfg)
+    return _DATA_CACHE[key]
+
+
+def _interp_from_bc(bc_actor, ds, lamda: float):
+    """The variant: every dataset point is a memory, the trained MLP-BC network is the network part."""
+    from torchrl_mcnn import MCNNActor
+    from torchrl_mcnn.memory_bank import MemoryBank
+
+    low, high = bc_actor.module[2].action_scaler.low, bc_actor.module[2].action_scaler.high
+    bank = MemoryBank.from_tensors(ds.obs, ds.act, loc=bc_actor.module[0].loc, scale=bc_actor.module[0].scale)
+    actor = MCNNActor(bank, action_low=low, action_high=high, lamda=lamda, squash="tanh", num_cells=[256, 256])
+    actor.backbone.load_state_dict(bc_actor.module[1].state_dict())
+    return actor
+
+
+def run_job(job: dict) -> list[dict]:
+    import torch
+
+    import utils
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
+    cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
+               num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
+    for k, v in job["overrides"].items():
+        _set(cfg, k, v)
+    ds = _dataset(cfg)
+    torch.manual_seed(job["seed"])
+    policy, loss, bank = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
+    history = []
+    if loss is not None:
+        rb = utils.make_replay_buffer(ds, cfg, job["method"], bank=bank, seed=job["seed"])
+        eval_fn = None
+        if job["seed"] == 0 and job["grid"] == "main":  # learning curves, one seed
+            def eval_fn(step):
+                r, d = utils.run_eval(policy, ds, 10, VAL_SEED + 1000)
+                return {"normalized_mean": utils.summarize(r)["normalized_mean"], **d}
+        history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
+                                     eval_fn=eval_fn, eval_interval=max(job["steps"] // 5, 1))
+    train_s = time.perf_counter() - t0
+    result, diag = utils.run_eval(policy, ds, job["episodes"], EVAL_SEED)
+    base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
+    base.update(table=job.get("table"), label=job.get("label"), n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes)
+    rows = [{**base, "method": job["method"], **utils.summarize(result), **diag, "history": history,
+             "train_seconds": train_s, "seconds": time.perf_counter() - t0}]
+    if job["method"] == "mlp_bc" and job["grid"] == "main":
+        # the variant: choose lambda on validation episodes, then report on the eval episodes
+        t1 = time.perf_counter()
+        val = {}
+        for lam in INTERP_LAMBDAS:
+            actor = _interp_from_bc(policy, ds, lam)
+            r, _ = utils.run_eval(actor, ds, job["val_episodes"], VAL_SEED)
+            val[str(lam)] = utils.summarize(r)["normalized_mean"]
+        best = max(INTERP_LAMBDAS, key=lambda lam: (val[str(lam)], -INTERP_LAMBDAS.index(lam)))
+        actor = _interp_from_bc(policy, ds, best)
+        r, d = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
+        rows.append({**base, "key": base["key"] + "+interp", "method": "mcnn_interp", **utils.summarize(r), **d,
+                     "lamda": best, "validation": val, "train_seconds": train_s,
+                     "seconds": train_s + time.perf_counter() - t1})
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+def _versions() -> str:
+    names = ["torch", "torchrl", "tensordict", "minari", "gymnasium", "gymnasium-robotics", "mujoco", "numpy"]
+    vs = []
+    for n in names:
+        try:
+            vs.append(f"{n} {md.version(n)}")
+        except md.PackageNotFoundError:
+            pass
+    return f"Python {platform.python_version()}, " + ", ".join(vs)
+
+
+def _cell_name(cell: dict) -> tuple[str, str]:
+    if cell.get("num_steps"):
+        return cell["task"], f"{cell['num_steps'] // 1000}k steps"
+    n = cell.get("num_episodes")
+    return cell["task"], "all 25 demos" if n is None else f"{n} demos"
+
+
+def _stats(rows: list[dict]) -> dict:
+    scores = [s for r in rows for s in (r["normalized_per_episode"] or [])]
+    per_seed = [r["normalized_mean"] for r in rows]
+    arr = np.asarray(scores, dtype=float)
+    return {
+        "mean": float(arr.mean()) if arr.size else math.nan,
+        "se": float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else math.nan,
+        "per_seed": per_seed,
+        "success": float(np.mean([r["success_rate"] for r in rows])),
+        "w_train": _mean(rows, "w_train_mean"),
+        "w_eval": _mean(rows, "w_eval_mean"),
+        "w001": _mean(rows, "w_eval_gt_001"),
+        "w05": _mean(rows, "w_eval_gt_05"),
+        "d_med": _mean(rows, "d_eval_median"),
+        "seconds": float(np.mean([r["seconds"] for r in rows])),
+        "steps": rows[0]["steps"] if rows[0]["method"] not in ("nn1", "vinn") else 0,
+        "n": len(rows),
+        "lamda": [r.get("lamda") for r in rows] if rows[0]["method"] == "mcnn_interp" else None,
+    }
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _fmt(x, nd=1):
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC", "mcnn": "MCNN+MLP (paper setting)",
+                "mcnn_interp": "MCNN-interp (variant)", "mlp_bc_oversample": "MLP-BC oversampled"}
+
+
+def write_report(rows: list[dict], out: Path, command: str, args) -> None:
+    main = [r for r in rows if r["grid"] == "main"]
+    lines = ["# Results", "",
+             "Every figure here was produced by the benchmark runner on this project's 2-core CPU machine and",
+             "is rebuilt from its cache (`benchmarks/results/grid.jsonl`) each time. Nothing is copied from the paper.", "",
+             f"- Command: `{command}`", f"- Versions: {_versions()}",
+             f"- Generated: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+             f"- Gradient steps per trained run: {sorted({r['steps'] for r in rows})} (Adam 3e-4, batch 256, 256-256 MLP)",
+             f"- Eval episode seeds start at {EVAL_SEED} (the same for every method of a cell); the variant's lambda is",
+             f"  chosen on validation seeds starting at {VAL_SEED}, from {INTERP_LAMBDAS}.",
+             "- Score: D4RL normalized score x100 (PointMaze: references from the dataset metadata: random policy and",
+             "  noiseless planner). `±` is the standard error over all eval episodes of all seeds; the per-seed means follow.",
+             ""]
+    cells = []
+    for r in main:
+        c = json.dumps(r["cell"], sort_keys=True)
+        if c not in cells:
+            cells.append(c)
+    by = {}
+    for r in main:
+        by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    lines += ["## Main grid", "",
+              "| task | data | method | score ± se | per-seed means | success | w train | w eval | eval w>0.01 | eval w>0.5 | median d eval | s/run |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    summary = {}
+    for c in cells:
+        cell = json.loads(c)
+        task, size = _cell_name(cell)
+        for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"):
+            rs = by.get((c, m))
+            if not rs:
+                continue
+            s = _stats(rs)
+            summary[(c, m)] = s
+            seeds = ", ".join(_fmt(x) for x in s["per_seed"]) if len(s["per_seed"]) > 1 else "–"
+            lam = f" (lambda {', '.join(map(str, s['lamda']))})" if s["lamda"] else ""
+            lines.append(
+                f"| {task} | {size} | {METHOD_LABEL[m]}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
+                f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
+                f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
+            )
+    lines += ["", *_targets(cells, summary, by), ""]
+    abl = [r for r in rows if r["grid"] == "ablations"]
+    if abl:
+        lines += ["## Ablations", "", "Cell: " + ", ".join(" ".join(_cell_name(json.loads(c))) for c in
+                                                         {json.dumps(r['cell'], sort_keys=True) for r in abl}),
+                  f"; {len({r['seed'] for r in abl})} training seeds, {abl[0]['episodes']} eval episodes per seed.", ""]
+        tables = []
+        for r in abl:
+            if r["table"] not in tables:
+                tables.append(r["table"])
+        for t in tables:
+            lines += [f"### {t}", "", "| setting | score ± se | per-seed means | success | w eval | eval w>0.01 |", "|---|---|---|---|---|---|"]
+            labels = []
+            for r in abl:
+                if r["table"] == t and r["label"] not in labels:
+                    labels.append(r["label"])
+            for lab in labels:
+                s = _stats([r for r in abl if r["table"] == t and r["label"] == lab])
+                lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
+                             f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
+            lines.append("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    _plots(cells, summary, main, out.parent)
+    log.info("wrote %s", out)
+
+
+def _targets(cells, summary, by) -> list[str]:
+    lines = ["## Targets, measured", ""]
+    def get(c, m):
+        return summary.get((c, m), {}).get("mean")
+    rows = [(c, json.loads(c)) for c in cells if get(c, "mcnn") is not None and get(c, "mlp_bc") is not None]
+    if not rows:
+        return lines + ["Not enough finished cells yet.", ""]
+    ge = [c for c, _ in rows if get(c, "mcnn") >= get(c, "mlp_bc")]
+    lines.append(f"- MCNN+MLP (paper setting) >= MLP-BC: **{len(ge)} of {len(rows)} cells**.")
+    low = [(c, cell) for c, cell in rows if cell.get("num_episodes") is not None and cell["num_episodes"] <= 25
+           or cell["task"] == "door-human"]
+    if low:
+        gains = []
+        for c, _ in low:
+            b = get(c, "mlp_bc")
+            gains.append((get(c, "mcnn") - b) / max(abs(b), 1e-6))
+        lines.append(f"- Low-data cells (<= 25 demos): mean relative gain of MCNN over MLP-BC **{100 * np.mean(gains):.0f}%** "
+                     f"(target: >= +50%; per cell: {', '.join(f'{100 * g:.0f}%' for g in gains)}).")
+    for other in ("nn1", "vinn"):
+        ok = [c for c, _ in rows if get(c, other) is not None and get(c, "mcnn") > get(c, other)]
+        lines.append(f"- MCNN+MLP > {METHOD_LABEL[other]}: **{len(ok)} of {len(rows)} cells**.")
+    paired = []
+    for c, _ in rows:
+        a = {r["seed"]: r["normalized_mean"] for r in by.get((c, "mcnn"), [])}
+        b = {r["seed"]: r["normalized_mean"] for r in by.get((c, "mlp_bc"), [])}
+        paired += [a[s] - b[s] for s in a if s in b]
+    if paired:
+        lines.append(f"- Paired per-seed differences MCNN − MLP-BC: {sum(d < 0 for d in paired)} of {len(paired)} negative.")
+    vrows = [c for c, _ in rows if get(c, "mcnn_interp") is not None and get(c, "nn1") is not None]
+    if vrows:
+        ok = [c for c in vrows if get(c, "mcnn_interp") >= max(get(c, "nn1"), get(c, "mlp_bc"))]
+        above = [c for c in vrows if get(c, "mcnn_interp") > max(get(c, "nn1"), get(c, "mlp_bc"))]
+        lines.append(f"- Variant (MCNN-interp) >= max(1-NN, MLP-BC): **{len(ok)} of {len(vrows)} cells**; above both in "
+                     f"{len(above)}.")
+        miss = [c for c in vrows if c not in ok]
+        for c in miss:
+            t, s = _cell_name(json.loads(c))
+            gap = get(c, "mcnn_interp") - max(get(c, "nn1"), get(c, "mlp_bc"))
+            se = summary[(c, "mcnn_interp")]["se"]
+            lines.append(f"  - missed: {t} {s}: {gap:+.1f} points (its standard error {se:.1f}).")
+    return lines
+
+
+def _plots(cells, summary, main, folder: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = []
+    for c in cells:
+        t = json.loads(c)["task"]
+        if t not in tasks and t != "door-human":
+            tasks.append(t)
+    if tasks:
+        fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+        for ax, t in zip(axes[0], tasks, strict=False):
+            for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"):
+                xs, ys, es = [], [], []
+                for c in cells:
+                    cell = json.loads(c)
+                    if cell["task"] != t or (c, m) not in summary:
+                        continue
+                    xs.append(cell.get("num_episodes") or cell.get("num_steps"))
+                    ys.append(summary[(c, m)]["mean"])
+                    es.append(summary[(c, m)]["se"])
+                if xs:
+                    order = np.argsort(xs)
+                    ax.errorbar(np.asarray(xs)[order], np.asarray(ys)[order], yerr=np.asarray(es)[order],
+                                marker="o", capsize=3, label=METHOD_LABEL[m])
+            ax.set_xscale("log")
+            ax.set_title(t)
+            ax.set_xlabel("demonstrations" if "maze" not in t else "transitions")
+            ax.set_ylabel("normalized score")
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(folder / "results_scores.png", dpi=110)
+        plt.close(fig)
+    curves = [r for r in main if r.get("history")]
+    if curves:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in curves:
+            t, s = _cell_name(r["cell"])
+            h = r["history"]
+            ax.plot([x["step"] for x in h], [x["normalized_mean"] for x in h], marker=".",
+                    label=f"{METHOD_LABEL[r['method']]} {t} {s}")
+        ax.set_xlabel("gradient step")
+        ax.set_ylabel("normalized score (10 validation episodes)")
+        ax.legend(fontsize=5, ncol=2)
+        fig.tight_layout()
+        fig.savefig(folder / "results_learning_curves.png", dpi=110)
+        plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- main
+def _prebuild(jobs) -> None:
+    """Builds the datasets the jobs need (once, before the workers start)."""
+    import utils
+
+    done = set()
+    for j in jobs:
+        task = j["cell"]["task"]
+        if task in done:
+            continue
+        done.add(task)
+        build = {"num_episodes": 100} if task.endswith("-expert") else {}
+        utils.make_dataset({"task": task, "build": build, "num_episodes": None, "num_steps": None})
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--grid", choices=["main", "ablations", "all"], default="main")
+    p.add_argument("--quick", action="store_true", help="a small grid: 3 cells, 1 seed, 2000 steps, 10 episodes")
+    p.add_argument("--steps", type=int, default=10_000)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--adroit-episodes", type=int, default=100)
+    p.add_argument("--maze-episodes", type=int, default=50)
+    p.add_argument("--val-episodes", type=int, default=20)
+    p.add_argument("--ablation-seeds", type=int, default=2)
+    p.add_argument("--ablation-episodes", type=int, default=50)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "results" / "grid.jsonl")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
+    p.add_argument("--report-only", action="store_true")
+    p.add_argument("--limit", type=int, default=None, help="run at most this many new jobs")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.steps, args.seeds, args.adroit_episodes, args.maze_episodes, args.val_episodes = 2000, [0], 10, 10, 5
+        args.cache = args.cache.with_name("grid_quick.jsonl")
+        args.out = args.out.with_name("results_quick.md")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    os.environ.setdefault("MINARI_DATASETS_PATH", str(ROOT / "data_cache" / "minari"))
+    command = "python recipes/benchmark.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    args.cache.parent.mkdir(parents=True, exist_ok=True)
+    rows = [json.loads(line) for line in args.cache.read_text().splitlines()] if args.cache.exists() else []
+    if not args.report_only:
+        done = {r["key"] for r in rows}
+        todo = [j for j in _jobs(args) if j["key"] not in done]
+        if args.limit is not None:
+            todo = todo[: args.limit]
+        log.info("%d jobs to run (%d cached rows)", len(todo), len(rows))
+        _prebuild(todo)
+        from tqdm.auto import tqdm
+
+        ctx = mp.get_context("fork")
+        with ctx.Pool(args.workers) if args.workers > 1 else _Serial() as pool, open(args.cache, "a") as f:
+            for new in tqdm(pool.imap_unordered(run_job, todo), total=len(todo), desc="jobs"):
+                for r in new:
+                    f.write(json.dumps(r) + "\n")
+                    f.flush()
+                    rows.append(r)
+                    log.info("%s %s seed %s: %.1f (%.0fs)", " ".join(_cell_name(r["cell"])), r["method"], r["seed"],
+                             r["normalized_mean"], r["seconds"])
+    write_report(rows, args.out, command, args)
+
+
+class _Serial:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def imap_unordered(self, fn, it):
+        return map(fn, it)
+
+
+if __name__ == "__main__":
+    main()
