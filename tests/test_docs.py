@@ -49,3 +49,12 @@ def test_docstring_examples(name):
     module = importlib.import_module(name)
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0, f"{result.failed} doctest(s) failed in {name}"
+
+
+def test_api_reference_is_up_to_date():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "docs"))
+    import gen_api
+
+    assert (ROOT / "docs" / "api.md").read_text() == gen_api.render(), "run `python docs/gen_api.py`"

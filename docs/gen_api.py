@@ -1,0 +1,73 @@
+"""Writes docs/api.md from the docstrings of every public class and function.
+
+    python docs/gen_api.py
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+
+MODULES = [
+    "torchrl_mcnn.functional",
+    "torchrl_mcnn.memory_bank",
+    "torchrl_mcnn.builders",
+    "torchrl_mcnn.actor",
+    "torchrl_mcnn.transform",
+    "torchrl_mcnn.loss",
+    "torchrl_mcnn.baselines",
+    "torchrl_mcnn.tasks",
+    "torchrl_mcnn.data.loading",
+    "torchrl_mcnn.data.flatten",
+    "torchrl_mcnn.data.registry",
+    "torchrl_mcnn.data.pointmaze",
+    "torchrl_mcnn.data.adroit",
+    "torchrl_mcnn.data.mjrl_policy",
+    "torchrl_mcnn.envs",
+    "torchrl_mcnn.evaluation",
+    "torchrl_mcnn.rendering",
+]
+
+
+def _signature(obj) -> str:
+    try:
+        return str(inspect.signature(obj))
+    except (TypeError, ValueError):
+        return "(...)"
+
+
+def render() -> str:
+    out = ["# API reference", "", "Generated from the docstrings by `python docs/gen_api.py`; do not edit by hand.", ""]
+    for name in MODULES:
+        module = importlib.import_module(name)
+        out += [f"## `{name}`", "", inspect.cleandoc(module.__doc__ or "").split("\n\n")[0], ""]
+        for public in getattr(module, "__all__", []):
+            obj = getattr(module, public)
+            if not (inspect.isclass(obj) or inspect.isfunction(obj)):
+                continue
+            if getattr(obj, "__module__", name) != name:
+                continue
+            kind = "class" if inspect.isclass(obj) else "def"
+            sig = _signature(obj.__init__ if inspect.isclass(obj) else obj).replace("(self, ", "(").replace("(self)", "()")
+            out += [f"### {kind} `{public}{sig}`", "", inspect.cleandoc(obj.__doc__ or "(no docstring)"), ""]
+            if inspect.isclass(obj):
+                for mname, member in inspect.getmembers(obj):
+                    if mname.startswith("_") or not (inspect.isfunction(member) or isinstance(member, property)):
+                        continue
+                    if mname not in obj.__dict__:
+                        continue
+                    doc = inspect.cleandoc(member.__doc__ or "")
+                    if not doc:
+                        continue
+                    first = doc.split("\n\n")[0].replace("\n", " ")
+                    msig = "" if isinstance(member, property) else _signature(member).replace("(self, ", "(").replace("(self)", "()")
+                    out.append(f"- `{mname}{msig}`: {first}")
+                out.append("")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    path = Path(__file__).resolve().parent / "api.md"
+    path.write_text(render())
+    print(f"wrote {path}")
