@@ -90,3 +90,36 @@ def test_unknown_method_and_task(datasets_path, tmp_path):
         utils.make_policy("gail", None, {}, seed=0)
     with pytest.raises(FileNotFoundError, match="nope/none-v0"):
         utils.make_dataset(_cfg(tmp_path, task="nope/none-v0"))
+
+
+def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(RECIPE / "train.py"), "task=door-human", "method=mlp_bc", f"run_dir={run_dir}",
+           "optim.steps=1000000", "eval.interval=0", "checkpoint.interval=1000000", "progress=false",
+           "logger.backend=csv", "eval.final_episodes=1"]
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(datasets_path)}
+    log_path = tmp_path / "log.txt"
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen(cmd, env=env, stdout=log_file, stderr=subprocess.STDOUT, text=True)
+        deadline = time.time() + 180
+        while "training from step 0" not in log_path.read_text() and time.time() < deadline:
+            time.sleep(0.5)
+        time.sleep(2)
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        proc.wait(timeout=60)
+    out = log_path.read_text()
+    assert proc.returncode != 0, out
+    assert "interrupted at step" in out
+    step = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
+    assert step > 0
+    resumed = subprocess.run(cmd[:-4] + [f"optim.steps={step + 5}", "eval.interval=0", "progress=false",
+                                         "eval.final_episodes=1"],
+                             env=env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert f"training from step {step} to {step + 5}" in resumed.stdout + resumed.stderr
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == step + 5

@@ -312,6 +312,7 @@ def train_policy(
         logger.info("resumed from %s at step %d", ckpt, start)
     step = start
     stop = steps if max_steps_this_call is None else min(steps, start + max_steps_this_call)
+    logger.info("training from step %d to %d", start, stop)
     bar = tqdm(total=steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
