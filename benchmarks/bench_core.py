@@ -188,47 +188,49 @@ def bench_train(batch: int = 256, dim: int = 45, act_dim: int = 6, memories: int
 
         return step
 
-    # MLP-BC: 256-256 MLP with a tanh head, MSE (torchrl BCLoss)
-    mlp = nn.Sequential(MLP(in_features=dim, out_features=act_dim, num_cells=[256, 256]), nn.Tanh())
-    bc_actor = TensorDictModule(mlp, in_keys=["observation"], out_keys=["action"])
-    bc_step = make_step(BCLoss(bc_actor))
-    try:
-        from torchrl_mcnn.actor import MCNNActor
-        from torchrl_mcnn.loss import MCNNLoss
+    from torchrl_mcnn.actor import MCNNActor, MLPBCActor
+    from torchrl_mcnn.loss import MCNNLoss
+    from torchrl_mcnn.transform import MemoryTransform
 
-        mcnn_actor = MCNNActor(bank, action_low=-1.0, action_high=1.0)
-        mcnn_step = make_step(MCNNLoss(mcnn_actor))
-        variant = "MCNNActor + MCNNLoss"
-    except ImportError:  # TODO: switch to the modules once torchrl_mcnn.actor / loss exist
-        from torchrl_mcnn.functional import mcnn_blend
+    # baseline, MLP-BC: the same 256-256 MLP on z-scored observations with a tanh head, torchrl BCLoss (MSE)
+    torch.manual_seed(0)
+    bc_actor = MLPBCActor(bank.loc, bank.scale, act_dim)
+    bc_step = make_step(BCLoss(bc_actor, loss_function="mse"))
+    # MCNN as the recipe trains it: each sample's nearest memory precomputed once by MemoryTransform
+    # (stored with the data in the replay buffer), the loss reusing those keys
+    torch.manual_seed(0)
+    mcnn_actor = MCNNActor(bank, action_low=-1.0, action_high=1.0)
+    annotated = MemoryTransform(bank)(data.clone())
+    opt = torch.optim.Adam(mcnn_actor.parameters(), lr=1e-3)
+    reuse_loss = MCNNLoss(mcnn_actor, reuse_memory_keys=True)
 
-        backbone = MLP(in_features=dim, out_features=act_dim, num_cells=[256, 256])
-        opt = torch.optim.Adam(backbone.parameters(), lr=1e-3)
+    def mcnn_step():
+        loss = reuse_loss(annotated)
+        opt.zero_grad()
+        loss["loss_bc"].backward()
+        opt.step()
 
-        def mcnn_step():
-            match = bank.lookup(data["observation"])
-            out, _ = mcnn_blend(match.action, match.distance, backbone(bank.normalize(data["observation"])))
-            loss = ((out - data["action"]) ** 2).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-
-        variant = "standalone mcnn_blend + MemoryBank.lookup"
+    # MCNN searching the bank at every step (no precomputation)
+    search_step = make_step(MCNNLoss(mcnn_actor))
     del g
     t_bc = best_time(bc_step, repeat=50, warmup=5, min_time=1.0)
     t_mcnn = best_time(mcnn_step, repeat=50, warmup=5, min_time=1.0)
+    t_search = best_time(search_step, repeat=30, warmup=3, min_time=1.0)
     ratio = t_mcnn / t_bc
     print(
-        f"MLP-BC step {t_bc * 1e3:.3f} ms | MCNN step ({variant}) {t_mcnn * 1e3:.3f} ms | ratio {ratio:.2f} "
-        f"(target <= 1.3: {'MET' if ratio <= 1.3 else 'NOT MET'})"
+        f"MLP-BC step {t_bc * 1e3:.3f} ms | MCNN step (precomputed memory keys) {t_mcnn * 1e3:.3f} ms | ratio "
+        f"{ratio:.2f} (target <= 1.3: {'MET' if ratio <= 1.3 else 'NOT MET'}) | MCNN step searching {memories:,} "
+        f"memories every step {t_search * 1e3:.3f} ms ({t_search / t_bc:.2f}x)"
     )
     return {
         "batch": batch,
         "memories": memories,
-        "variant": variant,
+        "variant": "MCNNActor + MCNNLoss(reuse_memory_keys=True) vs MLPBCActor + BCLoss(mse)",
         "mlp_bc_ms": t_bc * 1e3,
         "mcnn_ms": t_mcnn * 1e3,
         "ratio": ratio,
+        "mcnn_search_every_step_ms": t_search * 1e3,
+        "search_every_step_ratio": t_search / t_bc,
     }
 
 

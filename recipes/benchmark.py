@@ -54,11 +54,15 @@ def _cells(grid: str, quick: bool) -> list[dict]:
         ]
     if grid == "ablations":
         return [{"task": "door-expert", "num_episodes": 10}]
-    cells = [{"task": "door-human", "num_episodes": None}]
+    # ordered so that a partial run covers the regime the paper highlights (few demos) first
+    cells = []
     for task in ("door-expert", "pen-expert"):
-        cells += [{"task": task, "num_episodes": n} for n in ADROIT_SIZES]
-    for task in ("pointmaze-umaze", "pointmaze-medium"):
-        cells += [{"task": task, "num_steps": n} for n in MAZE_SIZES]
+        cells += [{"task": task, "num_episodes": n} for n in ADROIT_SIZES if n <= 25]
+    cells.append({"task": "door-human", "num_episodes": None})
+    for task in ("door-expert", "pen-expert"):
+        cells += [{"task": task, "num_episodes": n} for n in ADROIT_SIZES if n > 25]
+    for n in MAZE_SIZES:
+        cells += [{"task": task, "num_steps": n} for task in ("pointmaze-umaze", "pointmaze-medium")]
     return cells
 
 
@@ -353,10 +357,11 @@ def _targets(cells, summary, by) -> list[str]:
         lines.append(f"- Paired per-seed differences MCNN − MLP-BC: {sum(d < 0 for d in paired)} of {len(paired)} negative.")
     vrows = [c for c, _ in rows if get(c, "mcnn_interp") is not None and get(c, "nn1") is not None]
     if vrows:
-        ok = [c for c in vrows if get(c, "mcnn_interp") >= max(get(c, "nn1"), get(c, "mlp_bc"))]
-        above = [c for c in vrows if get(c, "mcnn_interp") > max(get(c, "nn1"), get(c, "mlp_bc"))]
+        tol = 0.01  # scores within 0.01 points count as equal (lambda = 0 reproduces 1-NN up to float rounding)
+        ok = [c for c in vrows if get(c, "mcnn_interp") >= max(get(c, "nn1"), get(c, "mlp_bc")) - tol]
+        above = [c for c in vrows if get(c, "mcnn_interp") > max(get(c, "nn1"), get(c, "mlp_bc")) + tol]
         lines.append(f"- Variant (MCNN-interp) >= max(1-NN, MLP-BC): **{len(ok)} of {len(vrows)} cells**; above both in "
-                     f"{len(above)}.")
+                     f"{len(above)} (within {tol} points counts as equal).")
         miss = [c for c in vrows if c not in ok]
         for c in miss:
             t, s = _cell_name(json.loads(c))

@@ -250,6 +250,7 @@ def evaluate(
     progress: bool = False,
     return_rollouts: bool = False,
     env: EnvBase | None = None,
+    num_threads: int | None = 1,
 ) -> EvalResult:
     """Evaluates ``policy`` for ``episodes`` episodes with deterministic actions.
 
@@ -273,6 +274,10 @@ def evaluate(
         return_rollouts: keep each episode's rollout TensorDict (with whatever the policy wrote,
             e.g. ``("memory", "weight")``) in :attr:`EvalResult.rollouts`.
         env: an env from :func:`~torchrl_mcnn.envs.make_env` to reuse (it is not closed).
+        num_threads: torch intra-op threads during the evaluation (restored afterwards). A rollout
+            feeds the policy one observation at a time, where extra threads only add
+            synchronisation: on a loaded 2-core machine a 20k-point 1-NN step took ~6 ms with 2
+            threads against ~0.06 ms with 1. ``None`` leaves the setting alone.
 
     Returns:
         An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available.
@@ -309,6 +314,9 @@ def evaluate(
     successes: list[bool] = []
     rollouts: list[TensorDictBase] = []
     start = time.perf_counter()
+    previous_threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
     was_training = _set_eval(policy)
     iterator: Sequence[int] = seeds
     if progress:
@@ -345,6 +353,7 @@ def evaluate(
                     n,
                 )
     finally:
+        torch.set_num_threads(previous_threads)
         if was_training:
             policy.train(True)
         if own_env:

@@ -27,8 +27,9 @@ logger = logging.getLogger(__name__)
 
 DistanceSpace = Literal["normalized", "raw"]
 
-#: Rows of the score matrix computed at once: keeps the (chunk, M) block in cache.
-_CHUNK_ELEMENTS = 1 << 20
+#: Elements of the (chunk, M) score block computed at once (16 MB in float32): bounds memory on
+#: large batches while keeping each block's matmul large enough to run at full speed.
+_CHUNK_ELEMENTS = 1 << 22
 
 
 class MemoryMatch(NamedTuple):
@@ -57,7 +58,7 @@ def nearest_neighbors(
     """Exact (exhaustive) k-nearest neighbours by L2 distance.
 
     Uses ``|q - m|^2 = |m|^2 - 2 q.m + |q|^2`` with one fused ``addmm`` per chunk of queries, then
-    ``argmin`` (``k = 1``) or ``topk``; the returned distances are recomputed directly from the
+    ``min`` (``k = 1``) or ``topk``; the returned distances are recomputed directly from the
     selected rows, so a query equal to a base row gets distance exactly 0.
 
     Args:
@@ -82,7 +83,8 @@ def nearest_neighbors(
         # |m|^2 - 2 q.m (|q|^2 is constant per row and does not change the ranking)
         scores = torch.addmm(base_sq_norms, q, base_t, beta=1.0, alpha=-2.0)
         if k == 1:
-            idx_out[start : start + rows, 0] = scores.argmin(dim=1)
+            # min(dim).indices is about 3x faster than argmin(dim) on CPU here (same result)
+            idx_out[start : start + rows, 0] = scores.min(dim=1).indices
         else:
             idx_out[start : start + rows] = scores.topk(k, dim=1, largest=False, sorted=True).indices
     dist = (queries.unsqueeze(1) - base[idx_out]).norm(dim=-1)
@@ -341,7 +343,7 @@ class MemoryBank(nn.Module):
         if flat.shape[0] == 1:
             # B = 1: a single fused matvec, no chunking machinery
             scores = torch.addmv(live["search_sq"], live["search"], query[0], beta=1.0, alpha=-2.0)
-            idx = scores.argmin().reshape(1)
+            idx = scores.min(dim=0).indices.reshape(1)
         else:
             idx = nearest_neighbors(query, live["search"], 1, live["search_sq"])[0].squeeze(1)
         distance = (normed - live["normed"][idx]).norm(dim=-1)
