@@ -5,24 +5,18 @@ from __future__ import annotations
 import doctest
 import importlib
 import re
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DOCTEST_MODULES = [
-    "torchrl_mcnn.functional",
-    "torchrl_mcnn.memory_bank",
-    "torchrl_mcnn.builders",
-    "torchrl_mcnn.actor",
-    "torchrl_mcnn.transform",
-    "torchrl_mcnn.loss",
-    "torchrl_mcnn.baselines",
-    "torchrl_mcnn.tasks",
-    "torchrl_mcnn.data.flatten",
-    "torchrl_mcnn.data.registry",
-]
+sys.path.insert(0, str(ROOT / "docs"))
+import gen_api  # noqa: E402
+
+#: every module of the API reference runs its docstring examples
+DOCTEST_MODULES = gen_api.MODULES
 
 
 def _python_blocks(path: Path) -> list[str]:
@@ -45,16 +39,12 @@ def test_doc_python_blocks_run(block, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("name", DOCTEST_MODULES)
-def test_docstring_examples(name):
+def test_docstring_examples(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))  # examples that set it are undone afterwards
     module = importlib.import_module(name)
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0, f"{result.failed} doctest(s) failed in {name}"
 
 
 def test_api_reference_is_up_to_date():
-    import sys
-
-    sys.path.insert(0, str(ROOT / "docs"))
-    import gen_api
-
     assert (ROOT / "docs" / "api.md").read_text() == gen_api.render(), "run `python docs/gen_api.py`"
