@@ -205,7 +205,11 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset) -> dict[s
     with torch.no_grad():
         match = policy.memory_bank.lookup(ds.obs)
         w_train = torch.exp(-policy.blend.lamda * match.distance)
+        raw = policy.backbone(policy.observation_scaler(TensorDict({"observation": ds.obs}, [ds.obs.shape[0]])))
+        raw = raw.get(policy.blend.in_keys[2])
     out["w_train_mean"] = float(w_train.mean())
+    # the hard clip's dead zone: outputs beyond +-1 get no gradient once beta = 0
+    out["raw_beyond_clip_train"] = float((raw.abs() > 1).float().mean())
     if result is not None and result.rollouts:
         w = torch.cat([r["memory", "weight"].reshape(-1) for r in result.rollouts])
         d = torch.cat([r["memory", "distance"].reshape(-1) for r in result.rollouts])
