@@ -90,6 +90,9 @@ def test_unknown_method_and_task(datasets_path, tmp_path):
         utils.make_policy("gail", None, {}, seed=0)
     with pytest.raises(FileNotFoundError, match="nope/none-v0"):
         utils.make_dataset(_cfg(tmp_path, task="nope/none-v0"))
+    # a task with no local builder points at Minari's D4RL dataset and says how to get it
+    with pytest.raises(FileNotFoundError, match=r"D4RL/pen/human-v2.*download=True"):
+        utils.make_dataset(_cfg(tmp_path, task="pen-human"))
 
 
 def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, tmp_path):

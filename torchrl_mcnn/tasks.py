@@ -71,7 +71,7 @@ class TaskSpec:
     env_kwargs: dict = field(default_factory=dict)
 
 
-def _adroit(name: str, env: str, horizon: int, success_steps: int) -> TaskSpec:
+def _adroit(name: str, env: str, horizon: int, success_steps: int, dataset_id: str | None = None) -> TaskSpec:
     kind, quality = name.split("-")
     lo, hi = ADROIT_REF_SCORES[kind]
     return TaskSpec(
@@ -79,7 +79,7 @@ def _adroit(name: str, env: str, horizon: int, success_steps: int) -> TaskSpec:
         env_id=env,
         horizon=horizon,
         family="adroit",
-        dataset_id=f"mcnn/{kind}/{quality}-v0",
+        dataset_id=dataset_id or f"mcnn/{kind}/{quality}-v0",
         ref_min_score=lo,
         ref_max_score=hi,
         success_steps=success_steps,
@@ -139,9 +139,10 @@ TASKS: dict[str, TaskSpec] = {
         _adroit("door-human", "AdroitHandDoor-v1", 200, 25),
         _adroit("door-expert", "AdroitHandDoor-v1", 200, 25),
         _adroit("pen-expert", "AdroitHandPen-v1", 100, 20),
-        _adroit("pen-human", "AdroitHandPen-v1", 100, 20),
-        _adroit("hammer-human", "AdroitHandHammer-v1", 200, 25),
-        _adroit("relocate-human", "AdroitHandRelocate-v1", 200, 25),
+        # no local builder for these: Minari's D4RL datasets (download=True when online)
+        _adroit("pen-human", "AdroitHandPen-v1", 100, 20, "D4RL/pen/human-v2"),
+        _adroit("hammer-human", "AdroitHandHammer-v1", 200, 25, "D4RL/hammer/human-v2"),
+        _adroit("relocate-human", "AdroitHandRelocate-v1", 200, 25, "D4RL/relocate/human-v2"),
         # D4RL maze2d / Minari pointmaze horizons.
         _maze("umaze", 300),
         _maze("medium", 600),

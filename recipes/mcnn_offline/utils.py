@@ -94,9 +94,9 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
         task = TASKS[name]
         dataset_id = task.dataset_id
         try:
-            minari_ds = load_minari_dataset(dataset_id)
+            minari_ds = load_minari_dataset(dataset_id, download=bool(cfg.get("download", False)))
         except FileNotFoundError:
-            if name not in DATASETS:
+            if name not in DATASETS:  # e.g. pen-human: Minari's D4RL/pen/human-v2, download=true when online
                 raise
             logger.info("dataset %s is not local: building it (%s)", dataset_id, build_kwargs)
             minari_ds = build_dataset(name, **build_kwargs)
@@ -105,7 +105,7 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
         minari_ds = load_minari_dataset(dataset_id, download=bool(cfg.get("download", False)))
         task = _task_for_minari_id(dataset_id, minari_ds)
     num_episodes = cfg.get("num_episodes")
-    td = load_minari_tensordict(dataset_id, num_episodes=num_episodes)
+    td = load_minari_tensordict(dataset_id, num_episodes=num_episodes, download=bool(cfg.get("download", False)))
     num_steps = cfg.get("num_steps")
     if num_steps is not None:
         if num_steps > td.shape[0]:

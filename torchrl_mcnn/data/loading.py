@@ -63,9 +63,10 @@ def dataset_root() -> Path:
 
 
 def _build_hint(dataset_id: str) -> str:
+    from torchrl_mcnn.data.registry import DATASETS
     from torchrl_mcnn.tasks import TASKS
 
-    names = [name for name, task in TASKS.items() if task.dataset_id == dataset_id]
+    names = [name for name, task in TASKS.items() if task.dataset_id == dataset_id and name in DATASETS]
     if names:
         return f"It is a project dataset: build it with `python -m torchrl_mcnn.data build {names[0]}`."
     return (
