@@ -33,7 +33,7 @@ class Constant(nn.Module):
 def test_actor_returns_memory_action_at_memory(bank):
     actor = MCNNActor(bank, action_spec=SPEC)
     out = actor(TensorDict({"observation": bank.observations.clone()}, [40]))
-    assert torch.allclose(out["action"], bank.actions, atol=1e-5)
+    assert torch.equal(out["action"], bank.actions)  # exactly, not up to a round trip through [-1, 1]
     assert torch.equal(out["memory", "weight"], torch.ones(40, 1))
     assert torch.equal(out["memory", "index"], torch.arange(40))
     assert torch.equal(out["memory", "distance"], torch.zeros(40, 1))
@@ -61,6 +61,20 @@ def test_actor_intermediate_weight_matches_formula(bank):
     expected = (a_m * w + 0.8 * (1 - w) * raw) * 2
     assert torch.allclose(out["memory", "weight"], w, atol=1e-6)
     assert torch.allclose(out["action"], expected, atol=1e-5)
+
+
+def test_actor_equals_mcnn_blend_in_normalized_units(bank):
+    from torchrl_mcnn.functional import mcnn_blend
+
+    torch.manual_seed(0)
+    actor = MCNNActor(bank, action_spec=SPEC, lamda=3.0, lipschitz=0.7)
+    q = bank.observations[:10] + 0.1 * torch.randn(10, 6)
+    out = actor(TensorDict({"observation": q}, [10]))
+    normalized, w = mcnn_blend(
+        out["memory", "action"] / 2, out["memory", "distance"], out["mcnn", "raw_action"], lamda=3.0, lipschitz=0.7
+    )
+    assert torch.allclose(out["action"], normalized * 2, atol=1e-6)
+    assert torch.equal(out["memory", "weight"], w)
 
 
 def test_actor_batch_shapes_and_backbone_module(bank):

@@ -34,7 +34,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_mcnn.functional import SquashName, mcnn_blend, squash
+from torchrl_mcnn.functional import SquashName, check_blend_inputs, memory_weight, squash
 from torchrl_mcnn.memory_bank import MemoryBank
 
 __all__ = [
@@ -263,17 +263,15 @@ class MCNNBlend(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         mem_action_key, distance_key, raw_key = self.in_keys
-        mem_action = self.action_scaler.normalize(tensordict.get(mem_action_key))
-        action, w = mcnn_blend(
-            mem_action,
-            tensordict.get(distance_key),
-            tensordict.get(raw_key),
-            lamda=self.lamda,
-            lipschitz=self.lipschitz,
-            beta=self.beta,
-            squash_kind=self.squash,
-        )
-        tensordict.set(self.out_keys[0], self.action_scaler.unnormalize(action))
+        mem_action = tensordict.get(mem_action_key)
+        raw = tensordict.get(raw_key)
+        distance = check_blend_inputs(mem_action, tensordict.get(distance_key), raw)
+        w = memory_weight(distance, self.lamda)
+        # mcnn_blend in normalized units, mapped back to env units. The map is affine and the weights
+        # sum to 1, so unnormalize(a_m' w + (1 - w) L clip(g)) = a_m w + (1 - w) unnormalize(L clip(g)):
+        # blending in env units is the same action, and exactly the memory's action where w = 1.
+        network = self.action_scaler.unnormalize(self.lipschitz * squash(raw, self.squash, self.beta))
+        tensordict.set(self.out_keys[0], mem_action * w + (1.0 - w) * network)
         tensordict.set(self.out_keys[1], w)
         return tensordict
 

@@ -33,6 +33,7 @@ __all__ = [
     "beta_schedule",
     "memory_weight",
     "mcnn_blend",
+    "check_blend_inputs",
     "squash",
     "SquashName",
 ]
@@ -95,6 +96,29 @@ def squash(x: torch.Tensor, kind: SquashName = "hard", beta: float | torch.Tenso
     raise ValueError(f"Unknown squash {kind!r}; expected one of 'hard', 'leaky', 'tanh', 'none'.")
 
 
+def check_blend_inputs(
+    memory_action: torch.Tensor, distance: torch.Tensor, network_output: torch.Tensor
+) -> torch.Tensor:
+    """Checks the shapes of the blend's inputs (nothing is broadcast) and returns ``distance`` as ``(*B, 1)``.
+
+    Raises:
+        ValueError: naming the shapes, if they do not line up.
+    """
+    if distance.shape == memory_action.shape[:-1]:
+        distance = distance.unsqueeze(-1)
+    if distance.shape != (*memory_action.shape[:-1], 1):
+        raise ValueError(
+            f"mcnn_blend: distance has shape {tuple(distance.shape)}, expected {tuple(memory_action.shape[:-1])} "
+            f"or {(*memory_action.shape[:-1], 1)} for memory_action of shape {tuple(memory_action.shape)}."
+        )
+    if network_output.shape != memory_action.shape:
+        raise ValueError(
+            f"mcnn_blend: network output has shape {tuple(network_output.shape)} but memory_action has "
+            f"{tuple(memory_action.shape)}; the backbone must output the action dimension."
+        )
+    return distance
+
+
 def mcnn_blend(
     memory_action: torch.Tensor,
     distance: torch.Tensor,
@@ -119,18 +143,7 @@ def mcnn_blend(
     Returns:
         ``(action, w)`` with ``w`` of shape ``(*B, 1)``.
     """
-    if distance.shape == memory_action.shape[:-1]:
-        distance = distance.unsqueeze(-1)
-    if distance.shape != (*memory_action.shape[:-1], 1):
-        raise ValueError(
-            f"mcnn_blend: distance has shape {tuple(distance.shape)}, expected {tuple(memory_action.shape[:-1])} "
-            f"or {(*memory_action.shape[:-1], 1)} for memory_action of shape {tuple(memory_action.shape)}."
-        )
-    if network_output.shape != memory_action.shape:
-        raise ValueError(
-            f"mcnn_blend: network output has shape {tuple(network_output.shape)} but memory_action has "
-            f"{tuple(memory_action.shape)}; the backbone must output the action dimension."
-        )
+    distance = check_blend_inputs(memory_action, distance, network_output)
     w = memory_weight(distance, lamda)
     action = memory_action * w + lipschitz * (1.0 - w) * squash(network_output, squash_kind, beta)
     return action, w
