@@ -301,6 +301,19 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
     lines += ["", *_targets(cells, summary, by), ""]
+    curves = [r for r in main if r.get("history")]
+    if curves:
+        steps = sorted({h["step"] for r in curves for h in r["history"]})
+        lines += ["## Learning curves (training seed 0, 10 validation episodes per point)", "",
+                  "Normalized score during training, on validation episode seeds (not the eval seeds). "
+                  "Plot: `docs/results_learning_curves.png`; scores against data size: `docs/results_scores.png`.", "",
+                  "| task | data | method | " + " | ".join(f"step {x}" for x in steps) + " |",
+                  "|---|---|---|" + "---|" * len(steps)]
+        for r in curves:
+            t, sz = _cell_name(r["cell"])
+            at = {h["step"]: h["normalized_mean"] for h in r["history"]}
+            lines.append(f"| {t} | {sz} | {METHOD_LABEL[r['method']]} | " + " | ".join(_fmt(at.get(x)) for x in steps) + " |")
+        lines.append("")
     abl = [r for r in rows if r["grid"] == "ablations"]
     if abl:
         lines += ["## Ablations", "", "Cell: " + ", ".join(" ".join(_cell_name(json.loads(c))) for c in
@@ -399,6 +412,10 @@ def _plots(cells, summary, main, folder: Path) -> None:
                     ax.errorbar(np.asarray(xs)[order], np.asarray(ys)[order], yerr=np.asarray(es)[order],
                                 marker="o", capsize=3, label=METHOD_LABEL[m])
             ax.set_xscale("log")
+            sizes = sorted({json.loads(c).get("num_episodes") or json.loads(c).get("num_steps") for c in cells
+                            if json.loads(c)["task"] == t})
+            ax.set_xticks(sizes, [f"{x // 1000}k" if x >= 1000 else str(x) for x in sizes])
+            ax.minorticks_off()
             ax.set_title(t)
             ax.set_xlabel("demonstrations" if "maze" not in t else "transitions")
             ax.set_ylabel("normalized score")
