@@ -94,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             kwargs["num_episodes"] = args.episodes
         if args.shared_data is not None:
             kwargs["shared_data"] = args.shared_data
+        kwargs["progress"] = not args.no_progress
         if args.force:
             from torchrl_mcnn.data.registry import dataset_id
 
