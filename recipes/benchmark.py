@@ -123,13 +123,33 @@ def _jobs(args) -> list[dict]:
             for seed in args.seeds:
                 for method in ("mlp_bc", "mcnn"):  # mlp_bc jobs also produce mcnn_interp
                     jobs.append(dict(grid=grid, cell=cell, method=method, seed=seed, episodes=episodes, overrides={}))
+    defaults = _base_cfg(args)
+    unique: dict[str, dict] = {}
     for j in jobs:
         j["steps"] = args.steps
         j["val_episodes"] = args.val_episodes
+        # overrides equal to the default config are dropped, so the paper setting that several ablation
+        # tables share is trained once and reported in each of them
+        j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v}
         j["key"] = json.dumps(
             {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps")}, sort_keys=True
         )
-    return jobs
+        alias = (j.get("table"), j.get("label"))
+        if j["key"] in unique:
+            unique[j["key"]]["aliases"].append(alias)
+        else:
+            j["aliases"] = [alias]
+            unique[j["key"]] = j
+    return list(unique.values())
+
+
+def _get(cfg: dict, dotted: str):
+    node = cfg
+    for p in dotted.split("."):
+        if not isinstance(node, dict) or p not in node:
+            return None
+        node = node[p]
+    return node
 
 
 # ----------------------------------------------------------------------------- one job
@@ -186,7 +206,8 @@ def run_job(job: dict) -> list[dict]:
     train_s = time.perf_counter() - t0
     result, diag = utils.run_eval(policy, ds, job["episodes"], EVAL_SEED)
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
-    base.update(table=job.get("table"), label=job.get("label"), n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes)
+    base.update(table=job.get("table"), label=job.get("label"), aliases=job.get("aliases"),
+                n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes)
     rows = [{**base, "method": job["method"], **utils.summarize(result), **diag, "history": history,
              "train_seconds": train_s, "seconds": time.perf_counter() - t0}]
     if job["method"] == "mlp_bc" and job["grid"] == "main":
@@ -492,6 +513,8 @@ def main(argv=None) -> None:
         ctx = mp.get_context("fork")
         with ctx.Pool(args.workers) if args.workers > 1 else _Serial() as pool, open(args.cache, "a") as f:
             for new in tqdm(pool.imap_unordered(run_job, todo), total=len(todo), desc="jobs"):
+                new = [{**r, "table": t, "label": lab} for r in new
+                       for t, lab in (r.pop("aliases", None) or [(r.get("table"), r.get("label"))])]
                 for r in new:
                     f.write(json.dumps(r) + "\n")
                     f.flush()
