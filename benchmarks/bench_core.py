@@ -166,9 +166,6 @@ def bench_build(n: int, k: int, dim: int = 45, kmeans_iter: int = 10) -> dict:
 def bench_train(batch: int = 256, dim: int = 45, act_dim: int = 6, memories: int = 10_000) -> dict:
     print(f"\n== one training step, batch {batch}, D = {dim}, A = {act_dim}, {memories:,} memories ==")
     from tensordict import TensorDict
-    from tensordict.nn import TensorDictModule
-    from torch import nn
-    from torchrl.modules import MLP
     from torchrl.objectives import BCLoss
 
     g = torch.Generator().manual_seed(0)

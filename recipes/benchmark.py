@@ -180,7 +180,6 @@ def _interp_from_bc(bc_actor, ds, lamda: float):
 
 def run_job(job: dict) -> list[dict]:
     import torch
-
     import utils
 
     torch.set_num_threads(1)

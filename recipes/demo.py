@@ -36,9 +36,8 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     os.environ.setdefault("MINARI_DATASETS_PATH", str(ROOT / "data_cache" / "minari"))
 
-    import yaml
-
     import utils
+    import yaml
 
     t_start = time.perf_counter()
     cfg = yaml.safe_load((ROOT / "recipes" / "mcnn_offline" / "config.yaml").read_text())
