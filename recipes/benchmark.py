@@ -300,7 +300,14 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     by = {}
     for r in main:
         by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    planned = [json.dumps(c, sort_keys=True) for c in _cells("main", False)]
+    complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
+                and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
+    missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in complete]
     lines += ["## Main grid", "",
+              f"Cells complete (every method, 3 training seeds): **{len(complete)} of {len(planned)}**."
+              + (f" Not yet run or partial: {', '.join(missing)}. `python recipes/benchmark.py --grid main --workers 2` "
+                 "continues from the cache." if missing else ""), "",
               "| task | data | method | score ± se | per-seed means | success | w train | w eval | eval w>0.01 | eval w>0.5 | median d eval | s/run |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     summary = {}
