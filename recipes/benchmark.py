@@ -345,9 +345,11 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         lines.append("")
     abl = [r for r in rows if r["grid"] == "ablations"]
     if abl:
-        lines += ["## Ablations", "", "Cell: " + ", ".join(" ".join(_cell_name(json.loads(c))) for c in
-                                                         {json.dumps(r['cell'], sort_keys=True) for r in abl}),
-                  f"; {len({r['seed'] for r in abl})} training seeds, {abl[0]['episodes']} eval episodes per seed.", ""]
+        cells_abl = ", ".join(" ".join(_cell_name(json.loads(c))) for c in {json.dumps(r["cell"], sort_keys=True) for r in abl})
+        lines += ["## Ablations", "",
+                  f"Cell: {cells_abl}; MCNN+MLP in the paper setting except for the one setting each table varies; "
+                  f"{len({r['seed'] for r in abl})} training seeds, {abl[0]['episodes']} eval episodes per seed, "
+                  f"{abl[0]['steps']} gradient steps. The paper-setting row is one run shared by the tables.", ""]
         tables = []
         for r in abl:
             if r["table"] not in tables:
