@@ -1,6 +1,9 @@
 # Offline MCNN recipe (TorchRL sota-implementations style). One-line run:
 #   python recipes/mcnn_offline/train.py task=door-human method=mcnn
 # Any key can be overridden on the command line (hydra syntax), e.g. optim.steps=20000 memory.lamda=1.
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # logs go to the terminal, no train.log file in the cwd
 task: door-human          # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
 method: mcnn              # mcnn | mlp_bc | mcnn_interp | mlp_bc_oversample | nn1 | vinn
 download: false           # for a remote Minari id, when online
