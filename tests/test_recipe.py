@@ -94,7 +94,8 @@ def test_unknown_method_and_task(datasets_path, tmp_path):
         utils.make_dataset(_cfg(tmp_path, task="pen-human"))
 
 
-def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, tmp_path):
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])  # Ctrl-C, and a kill
+def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, tmp_path, signame):
     import os
     import signal
     import subprocess
@@ -112,7 +113,7 @@ def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, 
         while "training from step 0" not in log_path.read_text() and time.time() < deadline:
             time.sleep(0.5)
         time.sleep(2)
-        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        proc.send_signal(getattr(signal, signame))
         proc.wait(timeout=60)
     out = log_path.read_text()
     assert proc.returncode != 0, out

@@ -234,23 +234,32 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None) -> tuple[E
 
 # ----------------------------------------------------------------------------- checkpoints
 class GracefulExit:
-    """Turns SIGTERM into KeyboardInterrupt so a killed run still writes its checkpoint."""
+    """Ctrl-C (SIGINT) or SIGTERM asks the training loop to stop at the next step boundary.
+
+    The loop then writes its checkpoint and raises ``KeyboardInterrupt``; nothing is interrupted
+    half-way through an optimizer step. A second signal interrupts at once.
+    """
+
+    def __init__(self):
+        self.requested: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.requested is not None:
+            raise KeyboardInterrupt(f"signal {signum} (second)")
+        self.requested = signum
 
     def __enter__(self):
-        self._old = signal.getsignal(signal.SIGTERM)
-
-        def handler(signum, frame):
-            raise KeyboardInterrupt(f"signal {signum}")
-
-        try:
-            signal.signal(signal.SIGTERM, handler)
-        except ValueError:  # not in the main thread
-            self._old = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not in the main thread: signals stay as they are
+                pass
         return self
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
         return False
 
 
@@ -320,8 +329,10 @@ def train_policy(
     bar = tqdm(total=steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
-        with GracefulExit():
+        with GracefulExit() as stopper:
             while step < stop:
+                if stopper.requested is not None:
+                    raise KeyboardInterrupt(f"signal {stopper.requested}")
                 batch = rb.sample()
                 out = loss(batch)
                 optim.zero_grad(set_to_none=True)
