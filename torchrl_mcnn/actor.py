@@ -46,13 +46,15 @@ __all__ = [
     "ActionScaler",
     "make_mlp",
     "MEMORY_KEYS",
+    "memory_key_path",
 ]
 
 #: Keys the lookup writes (relative to its ``memory_key`` prefix).
 MEMORY_KEYS = ("index", "distance", "action")
 
 
-def _key(prefix: NestedKey, name: str) -> tuple[str, ...]:
+def memory_key_path(prefix: NestedKey, name: str) -> tuple[str, ...]:
+    """``(*prefix, name)``: e.g. ``("memory", "index")`` for the default prefix."""
     prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
     return (*prefix, name)
 
@@ -138,7 +140,7 @@ class MemoryLookup(TensorDictModuleBase):
         self.memory_bank = memory_bank
         self.in_keys = [in_key]
         self.memory_key = memory_key
-        self.out_keys = [_key(memory_key, k) for k in MEMORY_KEYS]
+        self.out_keys = [memory_key_path(memory_key, k) for k in MEMORY_KEYS]
         self.reuse = reuse
 
     @contextlib.contextmanager
@@ -249,8 +251,8 @@ class MCNNBlend(TensorDictModuleBase):
         #: slope of the leaky clip; 0 except while a loss anneals it (see :meth:`beta_context`).
         self.beta = 0.0
         self.memory_key = memory_key
-        self.in_keys = [_key(memory_key, "action"), _key(memory_key, "distance"), raw_key]
-        self.out_keys = [out_key, _key(memory_key, "weight")]
+        self.in_keys = [memory_key_path(memory_key, "action"), memory_key_path(memory_key, "distance"), raw_key]
+        self.out_keys = [out_key, memory_key_path(memory_key, "weight")]
 
     @contextlib.contextmanager
     def beta_context(self, beta: float):

@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_mcnn.actor import _key
+from torchrl_mcnn.actor import memory_key_path
 from torchrl_mcnn.memory_bank import MemoryBank
 
 __all__ = ["NearestNeighborActor", "VINNActor"]
@@ -64,7 +64,7 @@ class NearestNeighborActor(TensorDictModuleBase):
         super().__init__()
         self.memory_bank = _dataset_bank(observations, actions, eps)
         self.in_keys = [in_key]
-        self.out_keys = [out_key, _key(memory_key, "index"), _key(memory_key, "distance")]
+        self.out_keys = [out_key, memory_key_path(memory_key, "index"), memory_key_path(memory_key, "distance")]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         match = self.memory_bank.lookup(tensordict.get(self.in_keys[0]), key=str(self.in_keys[0]))
@@ -104,7 +104,7 @@ class VINNActor(TensorDictModuleBase):
         self.memory_bank = _dataset_bank(observations, actions, eps)
         self.k = min(int(k), self.memory_bank.num_memories)
         self.in_keys = [in_key]
-        self.out_keys = [out_key, _key(memory_key, "index"), _key(memory_key, "distance")]
+        self.out_keys = [out_key, memory_key_path(memory_key, "index"), memory_key_path(memory_key, "distance")]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         idx, dist = self.memory_bank.knn(tensordict.get(self.in_keys[0]), self.k, key=str(self.in_keys[0]))

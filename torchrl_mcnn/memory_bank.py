@@ -240,9 +240,10 @@ class MemoryBank(nn.Module):
             "scale": self.scale,
             "normed": normed,
             "search": space,
-            "search_sq": _sq_norms(space),
             "normed_sq": _sq_norms(normed),
         }
+        # the search space is the normalized one by default: its norms are the same tensor
+        self._live["search_sq"] = self._live["normed_sq"] if space is normed else _sq_norms(space)
 
     def _apply(self, fn, recurse: bool = True):
         out = super()._apply(fn, recurse)

@@ -31,7 +31,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_mcnn.actor import MEMORY_KEYS, MemoryLookup, _key
+from torchrl_mcnn.actor import MEMORY_KEYS, MemoryLookup, memory_key_path
 from torchrl_mcnn.builders import build_memories
 from torchrl_mcnn.memory_bank import DistanceSpace, MemoryBank
 
@@ -87,7 +87,7 @@ class MemoryTransform(Transform):
         in_keys = ["observation"] if in_keys is None else list(in_keys)
         if len(in_keys) != 1:
             raise ValueError(f"MemoryTransform takes exactly one observation key, got {in_keys}.")
-        out_keys = [_key(memory_key, k) for k in MEMORY_KEYS]
+        out_keys = [memory_key_path(memory_key, k) for k in MEMORY_KEYS]
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         if memory_bank is None:
             memory_bank = MemoryBank(distance_space=distance_space)
