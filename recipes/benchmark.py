@@ -2,6 +2,7 @@
 
     python recipes/benchmark.py --grid main --workers 2          # the full grid (about 3 h here)
     python recipes/benchmark.py --grid ablations --workers 2
+    python recipes/benchmark.py --grid early_stop --workers 2   # the variant with early stopping
     python recipes/benchmark.py --quick                          # a small grid for trying things
     python recipes/benchmark.py --report-only                    # rewrite docs/results.md from the cache
 
@@ -14,6 +15,10 @@ clip with the annealed beta), ``mlp_bc`` (the same MLP, tanh head), ``nn1`` (1-N
 the network part, lambda chosen per training seed on *validation* episode seeds from
 ``INTERP_LAMBDAS``; lambda = 0 is exactly 1-NN and lambda = 1e9 is MLP-BC). Every method of
 a cell is evaluated on the same eval episode seeds, so the comparisons are paired.
+
+The ``early_stop`` grid trains MLP-BC again on the Adroit cells, scoring it on the validation
+seeds every tenth of training and keeping the best weights (``mlp_bc_es``); the variant built on
+that network, with lambda chosen on the same validation seeds, is ``mcnn_interp_es``.
 """
 
 from __future__ import annotations
@@ -54,6 +59,8 @@ def _cells(grid: str, quick: bool) -> list[dict]:
         ]
     if grid == "ablations":
         return [{"task": "door-expert", "num_episodes": 10}]
+    if grid == "early_stop":
+        return [c for c in _cells("main", False) if not c["task"].startswith("pointmaze")]
     # ordered so that a partial run covers the regime the paper highlights (few demos) first
     cells = []
     for task in ("door-expert", "pen-expert"):
@@ -106,7 +113,7 @@ def _set(cfg: dict, dotted: str, value) -> None:
 
 def _jobs(args) -> list[dict]:
     jobs = []
-    grids = ["main", "ablations"] if args.grid == "all" else [args.grid]
+    grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
         for cell in _cells(grid, args.quick):
             if grid == "ablations":
@@ -118,6 +125,10 @@ def _jobs(args) -> list[dict]:
                                          episodes=args.ablation_episodes))
                 continue
             episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+            if grid == "early_stop":  # one MLP-BC job per seed gives both the mlp_bc_es and mcnn_interp_es rows
+                jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, overrides={})
+                         for seed in args.seeds]
+                continue
             for method in ("nn1", "vinn"):
                 jobs.append(dict(grid=grid, cell=cell, method=method, seed=0, episodes=episodes, overrides={}))
             for seed in args.seeds:
@@ -193,23 +204,38 @@ def run_job(job: dict) -> list[dict]:
     torch.manual_seed(job["seed"])
     policy, loss, bank = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
     history = []
+    best = {"score": -math.inf, "step": None, "state": None}
     if loss is not None:
         rb = utils.make_replay_buffer(ds, cfg, job["method"], bank=bank, seed=job["seed"])
-        eval_fn = None
-        if job["seed"] == 0 and job["grid"] == "main":  # learning curves, one seed
+        eval_fn, interval = None, max(job["steps"] // 5, 1)
+        if job["grid"] == "early_stop":  # score on the validation seeds, keep the best weights
+            interval = max(job["steps"] // 10, 1)
+
+            def eval_fn(step):
+                r, _ = utils.run_eval(policy, ds, job["val_episodes"], VAL_SEED)
+                score = utils.summarize(r)["normalized_mean"]
+                if score > best["score"]:
+                    best.update(score=score, step=step,
+                                state={k: v.detach().clone() for k, v in policy.state_dict().items()})
+                return {"normalized_mean": score}
+        elif job["seed"] == 0 and job["grid"] == "main":  # learning curves, one seed
             def eval_fn(step):
                 r, d = utils.run_eval(policy, ds, 10, VAL_SEED + 1000)
                 return {"normalized_mean": utils.summarize(r)["normalized_mean"], **d}
         history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
-                                     eval_fn=eval_fn, eval_interval=max(job["steps"] // 5, 1))
+                                     eval_fn=eval_fn, eval_interval=interval)
+    suffix, extra = "", {}
+    if best["state"] is not None:
+        policy.load_state_dict(best["state"])
+        suffix, extra = "_es", {"best_step": best["step"], "best_validation": best["score"]}
     train_s = time.perf_counter() - t0
     result, diag = utils.run_eval(policy, ds, job["episodes"], EVAL_SEED)
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
     base.update(table=job.get("table"), label=job.get("label"), aliases=job.get("aliases"),
-                n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes)
-    rows = [{**base, "method": job["method"], **utils.summarize(result), **diag, "history": history,
+                n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes, **extra)
+    rows = [{**base, "method": job["method"] + suffix, **utils.summarize(result), **diag, "history": history,
              "train_seconds": train_s, "seconds": time.perf_counter() - t0}]
-    if job["method"] == "mlp_bc" and job["grid"] == "main":
+    if job["method"] == "mlp_bc" and job["grid"] in ("main", "early_stop"):
         # the variant: choose lambda on validation episodes, then report on the eval episodes
         t1 = time.perf_counter()
         val = {}
@@ -217,11 +243,11 @@ def run_job(job: dict) -> list[dict]:
             actor = _interp_from_bc(policy, ds, lam)
             r, _ = utils.run_eval(actor, ds, job["val_episodes"], VAL_SEED)
             val[str(lam)] = utils.summarize(r)["normalized_mean"]
-        best = max(INTERP_LAMBDAS, key=lambda lam: (val[str(lam)], -INTERP_LAMBDAS.index(lam)))
-        actor = _interp_from_bc(policy, ds, best)
+        chosen = max(INTERP_LAMBDAS, key=lambda lam: (val[str(lam)], -INTERP_LAMBDAS.index(lam)))
+        actor = _interp_from_bc(policy, ds, chosen)
         r, d = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
-        rows.append({**base, "key": base["key"] + "+interp", "method": "mcnn_interp", **utils.summarize(r), **d,
-                     "lamda": best, "validation": val, "train_seconds": train_s,
+        rows.append({**base, "key": base["key"] + "+interp", "method": "mcnn_interp" + suffix, **utils.summarize(r),
+                     **d, "lamda": chosen, "validation": val, "train_seconds": train_s,
                      "seconds": train_s + time.perf_counter() - t1})
     return rows
 
@@ -262,7 +288,8 @@ def _stats(rows: list[dict]) -> dict:
         "seconds": float(np.mean([r["seconds"] for r in rows])),
         "steps": rows[0]["steps"] if rows[0]["method"] not in ("nn1", "vinn") else 0,
         "n": len(rows),
-        "lamda": [r.get("lamda") for r in rows] if rows[0]["method"] == "mcnn_interp" else None,
+        "lamda": [r.get("lamda") for r in rows] if rows[0]["method"].startswith("mcnn_interp") else None,
+        "best_step": [r.get("best_step") for r in rows] if rows[0].get("best_step") is not None else None,
     }
 
 
@@ -276,7 +303,9 @@ def _fmt(x, nd=1):
 
 
 METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC", "mcnn": "MCNN+MLP (paper setting)",
-                "mcnn_interp": "MCNN-interp (variant)", "mlp_bc_oversample": "MLP-BC oversampled"}
+                "mcnn_interp": "MCNN-interp (variant)", "mlp_bc_oversample": "MLP-BC oversampled",
+                "mlp_bc_es": "MLP-BC, early-stopped", "mcnn_interp_es": "MCNN-interp, early-stopped network"}
+PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
 
 
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
@@ -330,6 +359,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
     lines += ["", *_targets(cells, summary, by), ""]
+    es = [r for r in rows if r["grid"] == "early_stop"]
+    if es:
+        lines += _early_stop_section(es, summary)
     curves = [r for r in main if r.get("history")]
     if curves:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
@@ -415,6 +447,71 @@ def _targets(cells, summary, by) -> list[str]:
     return lines
 
 
+def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
+    """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``)."""
+    by: dict = {}
+    for r in es:
+        by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    cells = []
+    for r in es:
+        c = json.dumps(r["cell"], sort_keys=True)
+        if c not in cells:
+            cells.append(c)
+    for key, rs in by.items():
+        summary[key] = _stats(rs)
+    lines = ["## The variant with an early-stopped network", "",
+             "Grid `early_stop` (`python recipes/benchmark.py --grid early_stop --workers 2`): MLP-BC trained again with",
+             "the same seeds and steps, scored on the validation seeds every tenth of training; the best weights are kept",
+             "(`MLP-BC, early-stopped`), and the variant is built on that network with lambda chosen on the same",
+             "validation seeds. Eval seeds are the main grid's, so every column is paired. The other columns are the",
+             "main grid's rows.", "",
+             "| task | data | 1-NN | VINN | MLP-BC | MLP-BC, early-stopped (best steps) | MCNN-interp | MCNN-interp, early-stopped (lambda) | success |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def cellfmt(c, m, extra=None):
+        s = summary.get((c, m))
+        if s is None:
+            return "–"
+        out = f"{_fmt(s['mean'])} ± {_fmt(s['se'])}"
+        if extra and s.get(extra):
+            out += f" ({', '.join(str(x) for x in s[extra])})"
+        return out
+
+    for c in cells:
+        t, sz = _cell_name(json.loads(c))
+        s_es = summary.get((c, "mcnn_interp_es"))
+        succ = f"{_fmt(100 * s_es['success'], 0)}%" if s_es else "–"
+        lines.append(f"| {t} | {sz} | {cellfmt(c, 'nn1')} | {cellfmt(c, 'vinn')} | {cellfmt(c, 'mlp_bc')} | "
+                     f"{cellfmt(c, 'mlp_bc_es', 'best_step')} | {cellfmt(c, 'mcnn_interp')} | "
+                     f"{cellfmt(c, 'mcnn_interp_es', 'lamda')} | {succ} |")
+    lines.append("")
+
+    def get(c, m):
+        return summary.get((c, m), {}).get("mean")
+
+    rows = [c for c in cells if all(get(c, m) is not None for m in ("mcnn_interp_es", "nn1", "mlp_bc", "vinn"))]
+    if rows:
+        tol = 0.05
+        ok = [c for c in rows if get(c, "mcnn_interp_es") >= max(get(c, "nn1"), get(c, "mlp_bc")) - tol]
+        above = [c for c in rows if get(c, "mcnn_interp_es") > max(get(c, "nn1"), get(c, "mlp_bc")) + tol]
+        ge_vinn = [c for c in rows if get(c, "mcnn_interp_es") >= get(c, "vinn") - tol]
+        lines.append(f"- MCNN-interp, early-stopped >= max(1-NN, MLP-BC): **{len(ok)} of {len(rows)} cells**; above both "
+                     f"in {len(above)}; >= VINN in {len(ge_vinn)} of {len(rows)}.")
+        for c in rows:
+            if c not in ok:
+                t, sz = _cell_name(json.loads(c))
+                gap = get(c, "mcnn_interp_es") - max(get(c, "nn1"), get(c, "mlp_bc"))
+                lines.append(f"  - missed: {t} {sz}: {gap:+.1f} points (its standard error "
+                             f"{summary[(c, 'mcnn_interp_es')]['se']:.1f}).")
+        bc = [c for c in rows if get(c, "mlp_bc_es") is not None]
+        if bc:
+            diffs = [get(c, "mlp_bc_es") - get(c, "mlp_bc") for c in bc]
+            lines.append(f"- Early stopping alone (MLP-BC, early-stopped − MLP-BC): mean {np.mean(diffs):+.1f} points over "
+                         f"{len(bc)} cells ({', '.join(f'{d:+.1f}' for d in diffs)}).")
+        lines.append("")
+    return lines
+
+
 def _plots(cells, summary, main, folder: Path) -> None:
     import matplotlib
 
@@ -429,7 +526,7 @@ def _plots(cells, summary, main, folder: Path) -> None:
     if tasks:
         fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
         for ax, t in zip(axes[0], tasks, strict=False):
-            for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"):
+            for m in PLOT_METHODS:
                 xs, ys, es = [], [], []
                 for c in cells:
                     cell = json.loads(c)
@@ -487,7 +584,7 @@ def _prebuild(jobs) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--grid", choices=["main", "ablations", "all"], default="main")
+    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "all"], default="main")
     p.add_argument("--quick", action="store_true", help="a small grid: 3 cells, 1 seed, 2000 steps, 10 episodes")
     p.add_argument("--steps", type=int, default=10_000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

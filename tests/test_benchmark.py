@@ -1,0 +1,83 @@
+"""The benchmark runner: its report is recomputed from the cached rows, and the early-stopping job keeps the best weights."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import benchmark  # noqa: E402
+
+CACHE = ROOT / "benchmarks" / "results" / "grid.jsonl"
+
+
+@pytest.fixture(scope="module")
+def cached_rows() -> list[dict]:
+    if not CACHE.exists():
+        pytest.skip(f"{CACHE} not found")
+    return [json.loads(line) for line in CACHE.read_text().splitlines()]
+
+
+def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
+    out = tmp_path / "results.md"
+    benchmark.write_report(cached_rows, out, "python recipes/benchmark.py --report-only", None)
+    text = out.read_text()
+    assert (tmp_path / "results_scores.png").stat().st_size > 0
+    main = [r for r in cached_rows if r["grid"] == "main"]
+    checked = 0
+    for r0 in main:
+        if r0["method"] != "mlp_bc" or r0["cell"] != {"task": "door-expert", "num_episodes": 5}:
+            continue
+        same = [r for r in main if r["cell"] == r0["cell"] and r["method"] == "mlp_bc"]
+        scores = np.concatenate([r["normalized_per_episode"] for r in same])
+        line = next(x for x in text.splitlines() if x.startswith("| door-expert | 5 demos | MLP-BC |"))
+        mean, se = map(float, re.search(r"\| ([-\d.]+) ± ([-\d.]+) \|", line).groups())
+        assert mean == pytest.approx(scores.mean(), abs=0.051)
+        assert se == pytest.approx(scores.std(ddof=1) / math.sqrt(scores.size), abs=0.051)
+        checked += 1
+        break
+    assert checked == 1
+    # the headline count, recomputed from the rows
+    means = {}
+    for r in main:
+        means.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).extend(r["normalized_per_episode"])
+    cells = {c for c, m in means if m == "mcnn" and (c, "mlp_bc") in means}
+    ge = sum(np.mean(means[(c, "mcnn")]) >= np.mean(means[(c, "mlp_bc")]) for c in cells)
+    assert f"MCNN+MLP (paper setting) >= MLP-BC: **{ge} of {len(cells)} cells**" in text
+    has_es = any(r["grid"] == "early_stop" for r in cached_rows)
+    assert ("## The variant with an early-stopped network" in text) == has_es
+
+
+@pytest.fixture(scope="module")
+def datasets_path(tmp_path_factory, shared_dir):
+    path = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def test_early_stop_job_keeps_the_best_validation_weights(datasets_path):
+    job = dict(grid="early_stop", cell={"task": "door-human", "num_episodes": None}, method="mlp_bc", seed=0,
+               episodes=2, overrides={}, steps=30, val_episodes=2, key="test", aliases=[(None, None)])
+    bc, interp = benchmark.run_job(job)
+    assert bc["method"] == "mlp_bc_es" and interp["method"] == "mcnn_interp_es"
+    history = bc["history"]
+    assert [h["step"] for h in history] == list(range(3, 31, 3))
+    best = max(history, key=lambda h: h["normalized_mean"])  # the first of equal scores wins, as in the runner
+    assert bc["best_step"] == best["step"] and bc["best_validation"] == best["normalized_mean"]
+    assert interp["best_step"] == bc["best_step"]
+    assert interp["lamda"] in benchmark.INTERP_LAMBDAS
+    assert set(interp["validation"]) == {str(x) for x in benchmark.INTERP_LAMBDAS}
+    assert len(bc["normalized_per_episode"]) == len(interp["normalized_per_episode"]) == 2
