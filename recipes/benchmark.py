@@ -212,7 +212,7 @@ def run_job(job: dict) -> list[dict]:
             interval = max(job["steps"] // 10, 1)
 
             def eval_fn(step):
-                r, _ = utils.run_eval(policy, ds, job["val_episodes"], VAL_SEED)
+                r, _ = utils.run_eval(policy, ds, job["val_episodes"], VAL_SEED, diagnostics=False)
                 score = utils.summarize(r)["normalized_mean"]
                 if score > best["score"]:
                     best.update(score=score, step=step,
@@ -241,7 +241,7 @@ def run_job(job: dict) -> list[dict]:
         val = {}
         for lam in INTERP_LAMBDAS:
             actor = _interp_from_bc(policy, ds, lam)
-            r, _ = utils.run_eval(actor, ds, job["val_episodes"], VAL_SEED)
+            r, _ = utils.run_eval(actor, ds, job["val_episodes"], VAL_SEED, diagnostics=False)
             val[str(lam)] = utils.summarize(r)["normalized_mean"]
         chosen = max(INTERP_LAMBDAS, key=lambda lam: (val[str(lam)], -INTERP_LAMBDAS.index(lam)))
         actor = _interp_from_bc(policy, ds, chosen)
@@ -322,6 +322,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              f"  chosen on validation seeds starting at {VAL_SEED}, from {INTERP_LAMBDAS}.",
              "- Score: D4RL normalized score x100 (PointMaze: references from the dataset metadata: random policy and",
              "  noiseless planner). `±` is the standard error over all eval episodes of all seeds; the per-seed means follow.",
+             "- Memory diagnostics: `w train` is the mean w over the training points (a fixed sample of 20,000 of them when",
+             "  there are more; rows cached before that change used every point); the eval columns cover every step of",
+             "  every eval episode. `median d eval` is the median distance to the nearest memory on those steps.",
              ""]
     cells = []
     for r in main:

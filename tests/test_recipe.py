@@ -84,6 +84,25 @@ def test_resume_takes_exactly_the_same_steps(datasets_path, tmp_path):
         assert torch.equal(a, c), k
 
 
+def test_memory_diagnostics_on_a_sample_of_the_training_data(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path)
+    ds = utils.make_dataset(cfg)
+    torch.manual_seed(0)
+    policy, _, _ = utils.make_policy("mcnn", ds, cfg, seed=0)
+    lam = policy.blend.lamda
+    full = utils.memory_diagnostics(None, policy, ds, sample=10**9)
+    w_all = torch.exp(-lam * policy.memory_bank.lookup(ds.obs).distance)
+    assert full["w_train_mean"] == pytest.approx(float(w_all.mean()), rel=1e-6)
+    # 500 of the 6729 points, drawn with the fixed seed: the mean over exactly those points
+    part = utils.memory_diagnostics(None, policy, ds, sample=500)
+    idx = torch.randperm(ds.obs.shape[0], generator=torch.Generator().manual_seed(0))[:500]
+    assert part["w_train_mean"] == pytest.approx(float(w_all[idx].mean()), rel=1e-5)
+    assert part["w_train_mean"] != pytest.approx(full["w_train_mean"], rel=1e-9)
+    # validation-only evaluations skip the figures
+    _, diag = utils.run_eval(policy, ds, 1, 1000, diagnostics=False)
+    assert diag == {}
+
+
 def test_unknown_method_and_task(datasets_path, tmp_path):
     with pytest.raises(ValueError, match="Unknown method 'gail'"):
         utils.make_policy("gail", None, {}, seed=0)

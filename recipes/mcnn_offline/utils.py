@@ -197,15 +197,28 @@ def make_replay_buffer(ds: Dataset, cfg: Mapping[str, Any], method: str, bank=No
 
 
 # ----------------------------------------------------------------------------- evaluation
-def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset) -> dict[str, float]:
-    """How much the memories are used: mean w on the training data and on eval-rollout states."""
+DIAGNOSTIC_SAMPLE = 20_000  # training points used for the w-on-training-data figures (all of them below this)
+
+
+def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
+                       sample: int = DIAGNOSTIC_SAMPLE) -> dict[str, float]:
+    """How much the memories are used: mean w on the training data and on eval-rollout states.
+
+    The training-data figures use ``sample`` training points drawn once with a fixed seed (every
+    point when there are fewer), so that a million-point dataset against a million memories
+    costs one small search instead of a full N x M one.
+    """
     out: dict[str, float] = {}
     if not isinstance(policy, MCNNActor):
         return out
+    obs = ds.obs
+    if obs.shape[0] > sample:
+        idx = torch.randperm(obs.shape[0], generator=torch.Generator().manual_seed(0))[:sample]
+        obs = obs[idx]
     with torch.no_grad():
-        match = policy.memory_bank.lookup(ds.obs)
+        match = policy.memory_bank.lookup(obs)
         w_train = torch.exp(-policy.blend.lamda * match.distance)
-        raw = policy.backbone(policy.observation_scaler(TensorDict({"observation": ds.obs}, [ds.obs.shape[0]])))
+        raw = policy.backbone(policy.observation_scaler(TensorDict({"observation": obs}, [obs.shape[0]])))
         raw = raw.get(policy.blend.in_keys[2])
     out["w_train_mean"] = float(w_train.mean())
     # the hard clip's dead zone: outputs beyond +-1 get no gradient once beta = 0
@@ -222,12 +235,15 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset) -> dict[s
     return out
 
 
-def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None) -> tuple[EvalResult, dict[str, float]]:
+def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
+             diagnostics: bool = True) -> tuple[EvalResult, dict[str, float]]:
+    """Evaluates ``policy`` on ``episodes`` seeded episodes; ``diagnostics=False`` skips the memory figures."""
+    want = diagnostics and isinstance(policy, MCNNActor)
     result = evaluate(
         policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
-        return_rollouts=isinstance(policy, MCNNActor),
+        return_rollouts=want,
     )
-    diag = memory_diagnostics(result, policy, ds)
+    diag = memory_diagnostics(result, policy, ds) if want else {}
     result.rollouts = None
     return result, diag
 
