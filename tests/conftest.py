@@ -44,3 +44,18 @@ def door_pairs(door_demos) -> tuple[torch.Tensor, torch.Tensor]:
     obs = np.concatenate([d["observations"] for d in door_demos]).astype(np.float32)
     act = np.clip(np.concatenate([d["actions"] for d in door_demos]), -1, 1).astype(np.float32)
     return torch.from_numpy(obs), torch.from_numpy(act)
+
+
+@pytest.fixture(scope="module")
+def datasets_path(tmp_path_factory, shared_dir):
+    """A fresh MINARI_DATASETS_PATH for the module: datasets built in it are real files that vanish afterwards."""
+    import os
+
+    path = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import sys
 from pathlib import Path
@@ -54,18 +53,6 @@ def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
     assert f"MCNN+MLP (paper setting) >= MLP-BC: **{ge} of {len(cells)} cells**" in text
     has_es = any(r["grid"] == "early_stop" for r in cached_rows)
     assert ("## The variant with an early-stopped network" in text) == has_es
-
-
-@pytest.fixture(scope="module")
-def datasets_path(tmp_path_factory, shared_dir):
-    path = tmp_path_factory.mktemp("minari")
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("MINARI_DATASETS_PATH", None)
-    else:
-        os.environ["MINARI_DATASETS_PATH"] = old
 
 
 def test_early_stop_job_keeps_the_best_validation_weights(datasets_path):

@@ -16,20 +16,6 @@ import train  # noqa: E402
 import utils  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def datasets_path(tmp_path_factory, shared_dir):
-    import os
-
-    path = tmp_path_factory.mktemp("minari")
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("MINARI_DATASETS_PATH", None)
-    else:
-        os.environ["MINARI_DATASETS_PATH"] = old
-
-
 def _cfg(tmp_path, **over):
     cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
     cfg.pop("hydra")
