@@ -506,6 +506,12 @@ def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
                 gap = get(c, "mcnn_interp_es") - max(get(c, "nn1"), get(c, "mlp_bc"))
                 lines.append(f"  - missed: {t} {sz}: {gap:+.1f} points (its standard error "
                              f"{summary[(c, 'mcnn_interp_es')]['se']:.1f}).")
+        strong = [c for c in rows if get(c, "mlp_bc_es") is not None]
+        ok_es = [c for c in strong if get(c, "mcnn_interp_es") >= max(get(c, "nn1"), get(c, "mlp_bc_es")) - tol]
+        lines.append(f"- Against the early-stopped MLP-BC instead: >= max(1-NN, MLP-BC early-stopped) in **{len(ok_es)} of "
+                     f"{len(strong)} cells** (gaps: "
+                     + ", ".join(f"{get(c, 'mcnn_interp_es') - max(get(c, 'nn1'), get(c, 'mlp_bc_es')):+.1f}" for c in strong)
+                     + ").")
         bc = [c for c in rows if get(c, "mlp_bc_es") is not None]
         if bc:
             diffs = [get(c, "mlp_bc_es") - get(c, "mlp_bc") for c in bc]
