@@ -178,7 +178,10 @@ def _dataset(cfg):
 
 
 def _interp_from_bc(bc_actor, ds, lamda: float):
-    """The variant: every dataset point is a memory, the trained MLP-BC network is the network part."""
+    """The variant: every dataset point is a memory, the trained MLP-BC network is the network part.
+
+    Only ``actor.blend.lamda`` differs between lambda candidates, so callers set it on one actor.
+    """
     from torchrl_mcnn import MCNNActor
     from torchrl_mcnn.memory_bank import MemoryBank
 
@@ -239,12 +242,13 @@ def run_job(job: dict) -> list[dict]:
         # the variant: choose lambda on validation episodes, then report on the eval episodes
         t1 = time.perf_counter()
         val = {}
+        actor = _interp_from_bc(policy, ds, INTERP_LAMBDAS[0])
         for lam in INTERP_LAMBDAS:
-            actor = _interp_from_bc(policy, ds, lam)
+            actor.blend.lamda = float(lam)
             r, _ = utils.run_eval(actor, ds, job["val_episodes"], VAL_SEED, diagnostics=False)
             val[str(lam)] = utils.summarize(r)["normalized_mean"]
         chosen = max(INTERP_LAMBDAS, key=lambda lam: (val[str(lam)], -INTERP_LAMBDAS.index(lam)))
-        actor = _interp_from_bc(policy, ds, chosen)
+        actor.blend.lamda = float(chosen)
         r, d = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
         rows.append({**base, "key": base["key"] + "+interp", "method": "mcnn_interp" + suffix, **utils.summarize(r),
                      **d, "lamda": chosen, "validation": val, "train_seconds": train_s,
@@ -436,18 +440,26 @@ def _targets(cells, summary, by) -> list[str]:
         lines.append(f"- Paired per-seed differences MCNN − MLP-BC: {sum(d < 0 for d in paired)} of {len(paired)} negative.")
     vrows = [c for c, _ in rows if get(c, "mcnn_interp") is not None and get(c, "nn1") is not None]
     if vrows:
-        tol = 0.05  # within 0.05 points counts as equal (rows made before the exact env-unit blend differ from 1-NN by float rounding)
-        ok = [c for c in vrows if get(c, "mcnn_interp") >= max(get(c, "nn1"), get(c, "mlp_bc")) - tol]
-        above = [c for c in vrows if get(c, "mcnn_interp") > max(get(c, "nn1"), get(c, "mlp_bc")) + tol]
+        ok, above, missed = _against_parents(vrows, summary, "mcnn_interp")
         lines.append(f"- Variant (MCNN-interp) >= max(1-NN, MLP-BC): **{len(ok)} of {len(vrows)} cells**; above both in "
-                     f"{len(above)} (within {tol} points counts as equal).")
-        miss = [c for c in vrows if c not in ok]
-        for c in miss:
-            t, s = _cell_name(json.loads(c))
-            gap = get(c, "mcnn_interp") - max(get(c, "nn1"), get(c, "mlp_bc"))
-            se = summary[(c, "mcnn_interp")]["se"]
-            lines.append(f"  - missed: {t} {s}: {gap:+.1f} points (its standard error {se:.1f}).")
+                     f"{len(above)} (within {TOL} points counts as equal).")
+        lines += missed
     return lines
+
+
+TOL = 0.05  # within 0.05 points counts as equal (rows made before the exact env-unit blend differ from 1-NN by float rounding)
+
+
+def _against_parents(cells, summary, method: str, bc: str = "mlp_bc") -> tuple[list, list, list[str]]:
+    """Cells where ``method`` is >= max(1-NN, ``bc``), cells where it is above both, and a line per miss."""
+    def gap(c):
+        return summary[(c, method)]["mean"] - max(summary[(c, "nn1")]["mean"], summary[(c, bc)]["mean"])
+
+    ok = [c for c in cells if gap(c) >= -TOL]
+    above = [c for c in cells if gap(c) > TOL]
+    missed = [f"  - missed: {' '.join(_cell_name(json.loads(c)))}: {gap(c):+.1f} points "
+              f"(its standard error {summary[(c, method)]['se']:.1f})." for c in cells if c not in ok]
+    return ok, above, missed
 
 
 def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
@@ -494,25 +506,17 @@ def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
 
     rows = [c for c in cells if all(get(c, m) is not None for m in ("mcnn_interp_es", "nn1", "mlp_bc", "vinn"))]
     if rows:
-        tol = 0.05
-        ok = [c for c in rows if get(c, "mcnn_interp_es") >= max(get(c, "nn1"), get(c, "mlp_bc")) - tol]
-        above = [c for c in rows if get(c, "mcnn_interp_es") > max(get(c, "nn1"), get(c, "mlp_bc")) + tol]
-        ge_vinn = [c for c in rows if get(c, "mcnn_interp_es") >= get(c, "vinn") - tol]
+        ok, above, missed = _against_parents(rows, summary, "mcnn_interp_es")
+        ge_vinn = [c for c in rows if get(c, "mcnn_interp_es") >= get(c, "vinn") - TOL]
         lines.append(f"- MCNN-interp, early-stopped >= max(1-NN, MLP-BC): **{len(ok)} of {len(rows)} cells**; above both "
                      f"in {len(above)}; >= VINN in {len(ge_vinn)} of {len(rows)}.")
-        for c in rows:
-            if c not in ok:
-                t, sz = _cell_name(json.loads(c))
-                gap = get(c, "mcnn_interp_es") - max(get(c, "nn1"), get(c, "mlp_bc"))
-                lines.append(f"  - missed: {t} {sz}: {gap:+.1f} points (its standard error "
-                             f"{summary[(c, 'mcnn_interp_es')]['se']:.1f}).")
-        strong = [c for c in rows if get(c, "mlp_bc_es") is not None]
-        ok_es = [c for c in strong if get(c, "mcnn_interp_es") >= max(get(c, "nn1"), get(c, "mlp_bc_es")) - tol]
-        lines.append(f"- Against the early-stopped MLP-BC instead: >= max(1-NN, MLP-BC early-stopped) in **{len(ok_es)} of "
-                     f"{len(strong)} cells** (gaps: "
-                     + ", ".join(f"{get(c, 'mcnn_interp_es') - max(get(c, 'nn1'), get(c, 'mlp_bc_es')):+.1f}" for c in strong)
-                     + ").")
+        lines += missed
         bc = [c for c in rows if get(c, "mlp_bc_es") is not None]
+        ok_es, _, _ = _against_parents(bc, summary, "mcnn_interp_es", bc="mlp_bc_es")
+        lines.append(f"- Against the early-stopped MLP-BC instead: >= max(1-NN, MLP-BC early-stopped) in **{len(ok_es)} of "
+                     f"{len(bc)} cells** (gaps: "
+                     + ", ".join(f"{get(c, 'mcnn_interp_es') - max(get(c, 'nn1'), get(c, 'mlp_bc_es')):+.1f}" for c in bc)
+                     + ").")
         if bc:
             diffs = [get(c, "mlp_bc_es") - get(c, "mlp_bc") for c in bc]
             lines.append(f"- Early stopping alone (MLP-BC, early-stopped − MLP-BC): mean {np.mean(diffs):+.1f} points over "

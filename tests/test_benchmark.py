@@ -31,19 +31,13 @@ def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
     text = out.read_text()
     assert (tmp_path / "results_scores.png").stat().st_size > 0
     main = [r for r in cached_rows if r["grid"] == "main"]
-    checked = 0
-    for r0 in main:
-        if r0["method"] != "mlp_bc" or r0["cell"] != {"task": "door-expert", "num_episodes": 5}:
-            continue
-        same = [r for r in main if r["cell"] == r0["cell"] and r["method"] == "mlp_bc"]
-        scores = np.concatenate([r["normalized_per_episode"] for r in same])
-        line = next(x for x in text.splitlines() if x.startswith("| door-expert | 5 demos | MLP-BC |"))
-        mean, se = map(float, re.search(r"\| ([-\d.]+) ± ([-\d.]+) \|", line).groups())
-        assert mean == pytest.approx(scores.mean(), abs=0.051)
-        assert se == pytest.approx(scores.std(ddof=1) / math.sqrt(scores.size), abs=0.051)
-        checked += 1
-        break
-    assert checked == 1
+    same = [r for r in main if r["method"] == "mlp_bc" and r["cell"] == {"task": "door-expert", "num_episodes": 5}]
+    assert same
+    scores = np.concatenate([r["normalized_per_episode"] for r in same])
+    line = next(x for x in text.splitlines() if x.startswith("| door-expert | 5 demos | MLP-BC |"))
+    mean, se = map(float, re.search(r"\| ([-\d.]+) ± ([-\d.]+) \|", line).groups())
+    assert mean == pytest.approx(scores.mean(), abs=0.051)
+    assert se == pytest.approx(scores.std(ddof=1) / math.sqrt(scores.size), abs=0.051)
     # the headline count, recomputed from the rows
     means = {}
     for r in main:
