@@ -297,6 +297,19 @@ def _stats(rows: list[dict]) -> dict:
     }
 
 
+def _job_minutes(rows: list[dict]) -> str:
+    """Worker-minutes per grid. An MLP-BC job also makes the variant row, whose ``seconds`` include the training."""
+    by_key = {r["key"]: r for r in rows}  # a run shared by several ablation tables is cached once per table
+    total: dict[str, float] = {}
+    for r in by_key.values():
+        if r["key"] + "+interp" in by_key:  # counted with its variant row
+            continue
+        bc = by_key.get(r["key"].removesuffix("+interp")) if r["key"].endswith("+interp") else None
+        t = r["seconds"] + (bc["seconds"] - bc["train_seconds"] if bc else 0.0)
+        total[r["grid"]] = total.get(r["grid"], 0.0) + t
+    return ", ".join(f"{g} {t / 60:.0f}" for g, t in total.items())
+
+
 def _mean(rows, key):
     vals = [r[key] for r in rows if r.get(key) is not None]
     return float(np.mean(vals)) if vals else None
@@ -329,6 +342,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              "- Memory diagnostics: `w train` is the mean w over the training points (a fixed sample of 20,000 of them when",
              "  there are more; rows cached before that change used every point); the eval columns cover every step of",
              "  every eval episode. `median d eval` is the median distance to the nearest memory on those steps.",
+             f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
     cells = []
     for r in main:
