@@ -6,7 +6,10 @@ Usage::
     python -m torchrl_mcnn.data build pointmaze-umaze [--steps N] [--seed S] [--force]
     python -m torchrl_mcnn.data build pen-expert [--episodes E] [--seed S] [--force]
 
-Datasets are written under ``MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``).
+Datasets are written under ``MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``). A
+``--dataset-id`` is checked before anything is collected, written or deleted: it must have
+minari's form ``[namespace/]name-vN`` and stay inside that folder, and ``--force`` deletes only a
+real dataset folder (one holding ``data/metadata.json``).
 
 Examples:
     >>> from torchrl_mcnn.data.__main__ import main
@@ -48,17 +51,14 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _delete_existing(dataset_id: str) -> None:
-    import minari
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    if get_dataset_path(dataset_id).exists():
-        logger.info("--force: deleting %s", dataset_id)
-        minari.delete_dataset(dataset_id)
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
+    """Entry point; returns the exit status.
+
+    Raises:
+        ValueError: for an invalid ``--dataset-id`` (raised before any data is collected, and
+            nothing is created or deleted), or an existing dataset without ``--force``.
+        SystemExit: for options that do not apply to the dataset.
+    """
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.command == "list":
@@ -71,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(f"(root: {root})\n")
         return 0
 
+    from torchrl_mcnn.data.loading import validate_dataset_id
+
     kwargs: dict = {"seed": args.seed}
     if args.dataset_id is not None:
+        validate_dataset_id(args.dataset_id)  # fail now, before the builder collects anything
         kwargs["dataset_id"] = args.dataset_id
     if args.name.startswith("pointmaze-"):
         if args.episodes is not None or args.shared_data is not None:
@@ -81,8 +84,6 @@ def main(argv: list[str] | None = None) -> int:
             kwargs["total_steps"] = args.steps
         if args.eval_episodes is not None:
             kwargs["eval_episodes"] = args.eval_episodes
-        kwargs["progress"] = not args.no_progress
-        kwargs["force"] = args.force
     else:
         if args.steps is not None or args.eval_episodes is not None:
             raise SystemExit(
@@ -94,11 +95,8 @@ def main(argv: list[str] | None = None) -> int:
             kwargs["num_episodes"] = args.episodes
         if args.shared_data is not None:
             kwargs["shared_data"] = args.shared_data
-        kwargs["progress"] = not args.no_progress
-        if args.force:
-            from torchrl_mcnn.data.registry import dataset_id
-
-            _delete_existing(args.dataset_id or dataset_id(args.name))
+    kwargs["progress"] = not args.no_progress
+    kwargs["force"] = args.force  # the builders delete only after their own checks pass
     start = time.perf_counter()
     dataset = build_dataset(args.name, **kwargs)
     logger.info(

@@ -54,6 +54,7 @@ import numpy as np
 from minari.data_collector.episode_buffer import EpisodeBuffer
 from tqdm.auto import tqdm
 
+from torchrl_mcnn.data.loading import delete_local_dataset, validate_dataset_id
 from torchrl_mcnn.data.mjrl_policy import DAPGPolicy, load_dapg_policy, load_mjrl_pickle
 from torchrl_mcnn.tasks import SHARED_DATA_ENV_VAR, TASKS, TaskSpec, normalized_score, shared_data_dir
 
@@ -320,14 +321,20 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _check_new_dataset(dataset_id: str) -> None:
-    path = Path(minari.storage.get_dataset_path(dataset_id))
-    if path.exists():
-        raise FileExistsError(
-            f"Minari dataset {dataset_id!r} already exists at {str(path)!r}. Load it with "
-            f"minari.load_dataset({dataset_id!r}), delete it with minari.delete_dataset({dataset_id!r}), or pass "
-            f"another dataset_id. (MINARI_DATASETS_PATH sets the datasets folder.)"
-        )
+def _check_new_dataset(dataset_id: str, force: bool = False) -> None:
+    """Validates the id; with ``force`` deletes an existing dataset, else refuses to overwrite it."""
+    path = validate_dataset_id(dataset_id)
+    if not path.exists():
+        return
+    if force:
+        delete_local_dataset(dataset_id)
+        return
+    raise FileExistsError(
+        f"Minari dataset {dataset_id!r} already exists at {str(path)!r}. Load it with "
+        f"minari.load_dataset({dataset_id!r}), rebuild it with force=True (CLI: --force), delete it with "
+        f"minari.delete_dataset({dataset_id!r}), or pass another dataset_id. (MINARI_DATASETS_PATH sets the "
+        f"datasets folder.)"
+    )
 
 
 def _shared_file(shared_data: str | os.PathLike | None, name: str) -> Path:
@@ -419,6 +426,7 @@ def build_door_human_dataset(
     dataset_id: str | None = None,
     seed: int = 0,
     progress: bool = True,
+    force: bool = False,
 ) -> minari.MinariDataset:
     """Builds the ``door-human`` Minari dataset by replaying the 25 human demos in ``AdroitHandDoor-v1``.
 
@@ -434,13 +442,17 @@ def build_door_human_dataset(
         dataset_id: Minari id; default ``TASKS["door-human"].dataset_id``.
         seed: base of the per-episode reset seeds (``seed + i``); the replay itself is deterministic.
         progress: show a tqdm bar.
+        force: delete an existing dataset with the same id first (after the shared files are found;
+            only a real dataset folder, with its ``data/metadata.json``, is deleted).
 
     Returns:
         The new :class:`minari.MinariDataset` (25 episodes, 6729 steps).
 
     Raises:
+        ValueError: for an invalid ``dataset_id`` (see
+            :func:`torchrl_mcnn.data.loading.validate_dataset_id`), checked before anything else.
         FileNotFoundError: if the shared folder or ``door-v0_demos.pickle`` is missing.
-        FileExistsError: if the dataset id already exists.
+        FileExistsError: if the dataset id already exists and ``force`` is false.
 
     Examples:
         >>> import os, tempfile
@@ -452,8 +464,9 @@ def build_door_human_dataset(
     """
     spec = TASKS["door-human"]
     dataset_id = dataset_id or spec.dataset_id
+    validate_dataset_id(dataset_id)
     demo_path = _shared_file(shared_data, DOOR_DEMOS_FILE)
-    _check_new_dataset(dataset_id)
+    _check_new_dataset(dataset_id, force=force)
     start = time.perf_counter()
     demos = load_door_demos(shared_data)
     max_len = max(len(d["actions"]) for d in demos)
@@ -549,6 +562,7 @@ def build_expert_dataset(
     shared_data: str | os.PathLike | None = None,
     dataset_id: str | None = None,
     progress: bool = True,
+    force: bool = False,
 ) -> minari.MinariDataset:
     """Builds a ``<task>-expert`` Minari dataset by sampling the DAPG expert policy.
 
@@ -569,14 +583,17 @@ def build_expert_dataset(
         shared_data: the hand_dapg folder; default ``TORCHRL_MCNN_SHARED_DATA`` or ``../shared/data/hand_dapg``.
         dataset_id: Minari id; default ``TASKS["<task>-expert"].dataset_id``.
         progress: show a tqdm bar.
+        force: delete an existing dataset with the same id first (after the policy file is found;
+            only a real dataset folder, with its ``data/metadata.json``, is deleted).
 
     Returns:
         The new :class:`minari.MinariDataset`.
 
     Raises:
-        ValueError: for an unknown task or ``num_episodes < 1``.
+        ValueError: for an unknown task, ``num_episodes < 1`` or an invalid ``dataset_id`` (see
+            :func:`torchrl_mcnn.data.loading.validate_dataset_id`).
         FileNotFoundError: if the shared folder or the policy file is missing.
-        FileExistsError: if the dataset id already exists.
+        FileExistsError: if the dataset id already exists and ``force`` is false.
 
     Examples:
         >>> import os, tempfile
@@ -590,9 +607,10 @@ def build_expert_dataset(
     if int(num_episodes) < 1:
         raise ValueError(f"num_episodes must be >= 1; got {num_episodes}.")
     dataset_id = dataset_id or spec.dataset_id
+    validate_dataset_id(dataset_id)
     policy_path_hint = Path("policies") / f"{task}-v0.pickle"
     policy_file = _shared_file(shared_data, str(policy_path_hint))
-    _check_new_dataset(dataset_id)
+    _check_new_dataset(dataset_id, force=force)
     start = time.perf_counter()
     policy = load_dapg_policy(task, shared_data)
     env = make_adroit_env(spec.env_id, spec.horizon)
@@ -661,6 +679,7 @@ def _main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     bd.add_argument("--episodes", type=int, default=100, help="expert datasets only")
     bd.add_argument("--seed", type=int, default=0)
     bd.add_argument("--dataset-id", default=None)
+    bd.add_argument("--force", action="store_true", help="delete an existing dataset with the same id first")
     for p in (ev, bd):
         p.add_argument(
             "--shared-data", default=None, help=f"hand_dapg folder (default ${SHARED_DATA_ENV_VAR})"
@@ -678,12 +697,12 @@ def _main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         start = time.perf_counter()
         if args.dataset == "door-human":
             ds = build_door_human_dataset(
-                shared_data=args.shared_data, dataset_id=args.dataset_id, seed=args.seed
+                shared_data=args.shared_data, dataset_id=args.dataset_id, seed=args.seed, force=args.force
             )
         else:
             ds = build_expert_dataset(
                 args.dataset.split("-")[0], num_episodes=args.episodes, seed=args.seed,
-                shared_data=args.shared_data, dataset_id=args.dataset_id,
+                shared_data=args.shared_data, dataset_id=args.dataset_id, force=args.force,
             )  # fmt: skip
         meta = ds.storage.metadata
         result = {

@@ -40,7 +40,8 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Sequence
+import shutil
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,15 @@ from tensordict import TensorDict
 
 from torchrl_mcnn.data.flatten import flatten_obs_dict
 
-__all__ = ["load_minari_dataset", "load_minari_tensordict", "load_minari_replay_buffer", "dataset_root"]
+__all__ = [
+    "load_minari_dataset",
+    "load_minari_tensordict",
+    "load_minari_replay_buffer",
+    "dataset_root",
+    "validate_dataset_id",
+    "delete_local_dataset",
+    "check_device",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +69,155 @@ def dataset_root() -> Path:
     """The local Minari root: ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``."""
     root = os.environ.get("MINARI_DATASETS_PATH")
     return Path(root) if root else Path.home() / ".minari" / "datasets"
+
+
+_ID_FORM = "'[namespace/]name-vN' (e.g. 'mcnn/pointmaze/umaze-v0')"
+
+
+def validate_dataset_id(dataset_id: str) -> Path:
+    """Checks a Minari dataset id before anything is written or deleted under it; returns its folder.
+
+    A valid id has minari's form ``[namespace/]name-vN`` (``minari.dataset.minari_dataset.DATASET_ID_RE``,
+    with the version required: minari itself cannot parse an id without one), no empty path
+    component, and resolves (symbolic links followed) to a folder strictly inside the datasets root
+    (:func:`dataset_root`). So ``"../outside-v0"``, ``"/tmp/x-v0"`` and a bare namespace such as
+    ``"mcnn"`` are refused.
+
+    Args:
+        dataset_id: the id to check.
+
+    Returns:
+        The dataset's folder, ``<root>/<dataset_id>`` (resolved); it may not exist yet.
+
+    Raises:
+        ValueError: the id is malformed or its folder is not inside the root; the message names the
+            id and the root.
+
+    Examples:
+        >>> import os, tempfile
+        >>> os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp()
+        >>> validate_dataset_id("mcnn/pointmaze/umaze-v0").relative_to(dataset_root().resolve()).as_posix()
+        'mcnn/pointmaze/umaze-v0'
+        >>> validate_dataset_id("../outside-v0")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: Invalid Minari dataset id '../outside-v0': ...
+    """
+    from minari.dataset.minari_dataset import DATASET_ID_RE
+
+    root = dataset_root().expanduser()
+    where = f"the datasets root {str(root)!r} (MINARI_DATASETS_PATH or ~/.minari/datasets)"
+    if not isinstance(dataset_id, str) or not dataset_id:
+        raise ValueError(
+            f"dataset_id must be a non-empty string of the form {_ID_FORM} naming a folder inside {where}, "
+            f"got {dataset_id!r}."
+        )
+    match = DATASET_ID_RE.fullmatch(dataset_id)
+    problem = None
+    if match is None or "//" in dataset_id:
+        problem = (
+            f"it is not of the form {_ID_FORM}: only letters, digits, '-', '_' and '/' between "
+            "non-empty names (no '..', no absolute path)"
+        )
+    elif match.group("version") is None:
+        problem = (
+            f"it has no version suffix '-vN' ({dataset_id!r} alone would name a namespace folder holding "
+            f"datasets, not a dataset); ids have the form {_ID_FORM}"
+        )
+    if problem is None:
+        resolved_root = root.resolve()
+        path = (resolved_root / dataset_id).resolve()
+        if path == resolved_root or resolved_root not in path.parents:
+            problem = f"it resolves to {str(path)!r}, outside {where}"
+    if problem is not None:
+        raise ValueError(
+            f"Invalid Minari dataset id {dataset_id!r}: {problem}. Datasets live inside {where}."
+        )
+    return path
+
+
+def delete_local_dataset(dataset_id: str, *, missing_ok: bool = True) -> bool:
+    """Deletes a local Minari dataset folder, after checking that it is one.
+
+    The id is checked by :func:`validate_dataset_id` first; the folder is deleted only if it holds
+    a dataset's ``data/metadata.json`` (so a namespace folder or any other folder is never
+    removed). Unlike ``minari.delete_dataset`` nothing is removed on a malformed id.
+
+    Args:
+        dataset_id: the dataset to delete.
+        missing_ok: return ``False`` when there is no such folder (else raise ``FileNotFoundError``).
+
+    Returns:
+        Whether a dataset was deleted.
+
+    Raises:
+        ValueError: for an invalid id (see :func:`validate_dataset_id`), or a folder that is not a
+            Minari dataset (no ``data/metadata.json``) or is a symbolic link.
+        FileNotFoundError: there is no such folder and ``missing_ok`` is false.
+
+    Examples:
+        >>> import os, tempfile
+        >>> os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp()
+        >>> delete_local_dataset("test/absent-v0")
+        False
+    """
+    path = validate_dataset_id(dataset_id)
+    link = dataset_root().expanduser() / dataset_id
+    if not path.exists() and not link.is_symlink():
+        if missing_ok:
+            return False
+        raise FileNotFoundError(f"No local Minari dataset {dataset_id!r} (looked in {str(path)!r}).")
+    if link.is_symlink():
+        raise ValueError(
+            f"Refusing to delete {str(link)!r} for dataset {dataset_id!r}: it is a symbolic link. Remove it by hand."
+        )
+    if not (path / "data" / "metadata.json").is_file():
+        raise ValueError(
+            f"Refusing to delete {str(path)!r} for dataset {dataset_id!r}: it is not a Minari dataset folder (no "
+            f"data/metadata.json in it; a namespace folder or another folder is never deleted). Check the id, or "
+            f"remove the folder by hand if you mean to."
+        )
+    logger.info("Deleting Minari dataset %s at %s", dataset_id, path)
+    shutil.rmtree(path)
+    return True
+
+
+def check_device(device: torch.device | str) -> torch.device:
+    """A ``torch.device`` that exists on this machine, or a clear error.
+
+    Args:
+        device: e.g. ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``.
+
+    Returns:
+        ``torch.device(device)``.
+
+    Raises:
+        ValueError: for a malformed device string, or a CUDA/MPS device this machine lacks (instead
+            of torch's ``AssertionError: Torch not compiled with CUDA enabled`` deep inside).
+
+    Examples:
+        >>> check_device("cpu")
+        device(type='cpu')
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"Invalid device {device!r} ({err}); pass e.g. device='cpu' or device='cuda'."
+        ) from err
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"device={str(device)!r}: CUDA is not available on this machine; pass device='cpu'."
+            )
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise ValueError(
+                f"device={str(device)!r}: this machine has {count} CUDA device(s) (cuda:0..cuda:{count - 1})."
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device={str(device)!r}: MPS is not available on this machine; pass device='cpu'.")
+    return dev
 
 
 def _build_hint(dataset_id: str) -> str:
@@ -192,6 +350,51 @@ def _iter_minari(dataset, indices: np.ndarray):
         yield ep.id, ep.observations, ep.actions, ep.rewards, ep.terminations, ep.truncations
 
 
+def _check_values(dataset_id: str, episode: int, key: str, value, space, space_name: str) -> None:
+    """Raises if ``value`` (one episode of one key) disagrees with ``space`` or is not finite."""
+    import gymnasium as gym
+
+    where = f"Minari dataset {dataset_id!r}, episode {episode}, key {key!r}"
+    if isinstance(space, gym.spaces.Dict):
+        if not isinstance(value, Mapping) or set(value) != set(space.spaces):
+            found = sorted(value) if isinstance(value, Mapping) else type(value).__name__
+            raise ValueError(
+                f"{where}: the data holds {found} but the dataset's {space_name} is a Dict with keys "
+                f"{sorted(space.spaces)}. The data and the metadata disagree: rebuild the dataset."
+            )
+        for sub, sub_space in space.spaces.items():
+            _check_values(dataset_id, episode, f"{key}/{sub}", value[sub], sub_space, space_name)
+        return
+    if not isinstance(
+        space, (gym.spaces.Box, gym.spaces.Discrete, gym.spaces.MultiBinary, gym.spaces.MultiDiscrete)
+    ):
+        return  # Tuple, Text, Graph...: no fixed per-step array to compare
+    array = np.asarray(value)
+    expected = space.shape
+    if array.ndim < 1 or tuple(array.shape[1:]) != tuple(expected):
+        raise ValueError(
+            f"{where}: the data has shape {tuple(array.shape)} (steps x {tuple(array.shape[1:])}), but the "
+            f"dataset's {space_name} {space} says {tuple(expected)} per step. The data and the metadata "
+            f"disagree: rebuild the dataset (nothing is reshaped or broadcast)."
+        )
+    _check_finite(where, array)
+
+
+def _check_finite(where: str, array: np.ndarray) -> None:
+    if not np.issubdtype(array.dtype, np.floating):
+        return
+    finite = np.isfinite(array)
+    if finite.all():
+        return
+    bad = np.argwhere(~finite)
+    step = int(bad[0][0])
+    raise ValueError(
+        f"{where}: {bad.shape[0]} non-finite value(s) (NaN/inf), the first at step {step} "
+        f"(index {tuple(int(i) for i in bad[0])}, value {float(array[tuple(bad[0])])}). Clean or rebuild the dataset; "
+        f"NaN/inf would poison normalization statistics and training."
+    )
+
+
 def _to_tensor(array: np.ndarray) -> torch.Tensor:
     array = np.asarray(array)
     if np.issubdtype(array.dtype, np.floating):
@@ -220,7 +423,10 @@ def load_minari_tensordict(
     Raises:
         FileNotFoundError: the dataset is not local (the message says how to build or download it).
         RuntimeError: the HDF5 file cannot be read (the message names the file).
-        ValueError: bad ``num_episodes`` / ``episode_indices``, or episodes whose lengths disagree.
+        ValueError: bad ``num_episodes`` / ``episode_indices``; episodes whose lengths disagree; an
+            observation or action whose per-step shape disagrees with the dataset's
+            ``observation_space`` / ``action_space``; NaN or inf in an observation, action or reward
+            (each message names the dataset id, the episode, the key and the step).
 
     Examples:
         >>> import os, tempfile
@@ -251,6 +457,11 @@ def load_minari_tensordict(
     }
     try:
         for ep_id, obs, act, rew, term, trunc in episodes:
+            _check_values(
+                dataset_id, ep_id, "observation", obs, dataset.observation_space, "observation_space"
+            )
+            _check_values(dataset_id, ep_id, "action", act, dataset.action_space, "action_space")
+            _check_finite(f"Minari dataset {dataset_id!r}, episode {ep_id}, key 'reward'", np.asarray(rew))
             obs = flatten_obs_dict(obs, batch_dims=1)
             act = flatten_obs_dict(act, batch_dims=1)
             steps = len(rew)
@@ -339,7 +550,8 @@ def load_minari_replay_buffer(
         transform: an optional replay-buffer transform.
 
     Raises:
-        see :func:`load_minari_tensordict`; ``ValueError`` if ``batch_size < 1``.
+        see :func:`load_minari_tensordict`; ``ValueError`` if ``batch_size < 1`` or ``device`` is not
+        available here (e.g. ``"cuda"`` without CUDA).
 
     Examples:
         >>> import os, tempfile
@@ -355,6 +567,7 @@ def load_minari_replay_buffer(
 
     if int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}.")
+    device = check_device(device)
     td = load_minari_tensordict(
         dataset_id, download=download, num_episodes=num_episodes, episode_indices=episode_indices
     )

@@ -372,14 +372,17 @@ def build_pointmaze_dataset(
         eval_episodes: episodes of the evaluation env used for ``ref_min_score`` (random policy) and
             ``ref_max_score`` (noiseless planner).
         progress: show a tqdm progress bar.
-        force: delete an existing dataset with the same id first.
+        force: delete an existing dataset with the same id first (only a real dataset folder, with
+            its ``data/metadata.json``, is deleted).
 
     Returns:
         the :class:`minari.MinariDataset`.
 
     Raises:
-        ValueError: for an unknown size, ``total_steps < 1``, ``eval_episodes < 1``, or if the
-            dataset exists and ``force`` is false.
+        ValueError: for an unknown size, ``total_steps < 1``, ``eval_episodes < 1``, an invalid
+            ``dataset_id`` (see :func:`torchrl_mcnn.data.loading.validate_dataset_id`; checked before
+            any data is collected), if the dataset exists and ``force`` is false, or if ``force`` would
+            delete a folder that is not a Minari dataset.
 
     Examples:
         >>> import os, tempfile
@@ -389,7 +392,8 @@ def build_pointmaze_dataset(
         ('mcnn/pointmaze/umaze-v0', 300)
     """
     import minari
-    from minari.storage.datasets_root_dir import get_dataset_path
+
+    from torchrl_mcnn.data.loading import delete_local_dataset, validate_dataset_id
 
     task = _task(size)
     if total_steps < 1:
@@ -397,7 +401,7 @@ def build_pointmaze_dataset(
     if eval_episodes < 1:
         raise ValueError(f"eval_episodes must be >= 1, got {eval_episodes}.")
     dataset_id = dataset_id or task.dataset_id
-    path = get_dataset_path(dataset_id)
+    path = validate_dataset_id(dataset_id)  # before anything is collected, written or deleted
     if path.exists():
         if not force:
             raise ValueError(
@@ -405,8 +409,7 @@ def build_pointmaze_dataset(
                 f"torchrl_mcnn.data.load_minari_tensordict({dataset_id!r}), or rebuild with force=True "
                 f"(CLI: --force)."
             )
-        logger.info("Deleting existing dataset %s at %s", dataset_id, path)
-        minari.delete_dataset(dataset_id)
+        delete_local_dataset(dataset_id)
 
     t0 = time.perf_counter()
     logger.info("Collecting %d steps in %s (seed %d)", total_steps, task.env_id, seed)

@@ -59,12 +59,15 @@ def build_dataset(name: str, **kwargs):
 
     Keyword arguments go to the builder: :func:`torchrl_mcnn.data.pointmaze.build_pointmaze_dataset`
     (``total_steps``, ``seed``, ``dataset_id``, ``eval_episodes``, ``progress``, ``force``),
-    ``torchrl_mcnn.data.adroit.build_door_human_dataset`` (``shared_data``, ``dataset_id``, ``seed``)
-    or ``torchrl_mcnn.data.adroit.build_expert_dataset`` (``num_episodes``, ``seed``, ``shared_data``,
-    ``dataset_id``).
+    ``torchrl_mcnn.data.adroit.build_door_human_dataset`` (``shared_data``, ``dataset_id``, ``seed``,
+    ``progress``, ``force``) or ``torchrl_mcnn.data.adroit.build_expert_dataset`` (``num_episodes``,
+    ``seed``, ``shared_data``, ``dataset_id``, ``progress``, ``force``). Every builder checks
+    ``dataset_id`` with :func:`torchrl_mcnn.data.loading.validate_dataset_id` before it collects,
+    writes or deletes anything.
 
     Raises:
-        ValueError: for an unknown name; the message lists the known ones.
+        ValueError: for an unknown name (the message lists the known ones), or an invalid
+            ``dataset_id`` (raised by the builder before any work).
 
     Examples:
         >>> import os, tempfile
