@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -40,12 +41,26 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_mcnn.data.loading import check_device
 from torchrl_mcnn.envs import SUCCESS_KEY, make_env, resolve_task
 from torchrl_mcnn.tasks import TaskSpec, normalized_score
 
-__all__ = ["EvalResult", "evaluate", "evaluate_many", "episode_success", "check_policy_output"]
+__all__ = [
+    "EvalResult",
+    "evaluate",
+    "evaluate_many",
+    "episode_success",
+    "check_policy_output",
+    "action_bounds_violation",
+]
 
 logger = logging.getLogger(__name__)
+
+#: What to do with an action outside the env's action-spec bounds.
+ActionBoundsMode = Literal["raise", "warn", "ignore"]
+#: Relative tolerance of the bounds check: ``|bound| * 1e-6`` (at least ``1e-6``) past a bound is accepted,
+#: so float32 rounding of an action computed in bounds (e.g. ``w * 1 + (1 - w) * 1``) is not flagged.
+ACTION_BOUNDS_RTOL = 1e-6
 
 
 @dataclass
@@ -162,17 +177,81 @@ def episode_success(
     return n > 0, n
 
 
-def check_policy_output(tensordict: TensorDictBase | None, env: EnvBase, *, where: str = "") -> None:
+def _fmt(values: torch.Tensor) -> str:
+    flat = values.reshape(-1).tolist()
+    if len(set(flat)) == 1:
+        return f"{flat[0]:g}"
+    return "[" + ", ".join(f"{v:g}" for v in flat) + "]"
+
+
+def action_bounds_violation(
+    action: torch.Tensor, spec: Any, key: Any = "action", where: str = ""
+) -> str | None:
+    """A message describing how ``action`` leaves ``spec``'s bounds, or ``None`` when it does not.
+
+    Entries more than :data:`ACTION_BOUNDS_RTOL` x ``max(1, |bound|)`` past a bound count as out of
+    bounds. Specs without ``space.low`` / ``space.high`` (unbounded, discrete) are never violated.
+
+    Args:
+        action: the action, shaped like ``spec``.
+        spec: the env's action spec (e.g. a :class:`~torchrl.data.Bounded`).
+        key: the action key, for the message.
+        where: a note for the message, e.g. ``" at step 3 of episode 0 (seed 0)"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> spec = Bounded(-1.0, 1.0, shape=(2,))
+        >>> action_bounds_violation(torch.tensor([0.5, 1.0 + 1e-7]), spec) is None
+        True
+        >>> print(action_bounds_violation(torch.tensor([0.5, 1.5]), spec))  # doctest: +ELLIPSIS
+        The policy's 'action' is outside the env's action bounds: action[1] = 1.5 is not in [-1, 1] ...
+    """
+    space = getattr(spec, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if low is None or high is None or not torch.is_floating_point(action):
+        return None
+    low = torch.as_tensor(low, device=action.device, dtype=action.dtype).expand_as(action)
+    high = torch.as_tensor(high, device=action.device, dtype=action.dtype).expand_as(action)
+    tol_low = ACTION_BOUNDS_RTOL * low.abs().clamp_min(1.0)
+    tol_high = ACTION_BOUNDS_RTOL * high.abs().clamp_min(1.0)
+    outside = (action < low - tol_low) | (action > high + tol_high)
+    if not bool(outside.any()):
+        return None
+    bad = outside.nonzero()
+    first = tuple(int(i) for i in bad[0])
+    index = ", ".join(map(str, first))
+    excess = torch.maximum(low - action, action - high).clamp_min(0.0)
+    return (
+        f"The policy's {key!r} is outside the env's action bounds{where}: {key}[{index}] = "
+        f"{float(action[first]):g} is not in [{float(low[first]):g}, {float(high[first]):g}] "
+        f"({bad.shape[0]} of {action.numel()} entries out of bounds, by up to {float(excess.max()):g}; "
+        f"the bounds are low={_fmt(low)}, high={_fmt(high)}). The env would clip it silently. Squash the "
+        f"policy's output into the bounds (tanh, clamp), or pass action_bounds='warn' or 'ignore' to evaluate()."
+    )
+
+
+def check_policy_output(
+    tensordict: TensorDictBase | None,
+    env: EnvBase,
+    *,
+    where: str = "",
+    action_bounds: ActionBoundsMode = "raise",
+) -> None:
     """Checks the action a policy wrote into ``tensordict`` against ``env``'s action spec.
 
     Args:
         tensordict: the tensordict after the policy ran (``None`` if the policy returned nothing).
         env: the env whose ``action_key`` and ``action_spec`` are expected.
         where: a note for the messages, e.g. ``" at step 3 of episode 0 (seed 0)"``.
+        action_bounds: an action outside the spec's bounds (beyond a ``1e-6`` relative tolerance)
+            raises (``"raise"``), emits a ``UserWarning`` (``"warn"``) or passes (``"ignore"``).
 
     Raises:
         KeyError: if there is no action entry (the message names the key and what was written).
-        ValueError: if the action's shape differs from the env's action spec, or it is not finite.
+        ValueError: if the action's shape differs from the env's action spec, it is not finite, or
+            (``action_bounds="raise"``) it is outside the spec's bounds (the message names the
+            bounds, the offending entry and value, and ``where``).
 
     Examples:
         >>> import torch
@@ -184,7 +263,13 @@ def check_policy_output(tensordict: TensorDictBase | None, env: EnvBase, *, wher
         Traceback (most recent call last):
         ...
         ValueError: The policy's 'action' has shape (3,), but this env expects shape (2,)...
+        >>> check_policy_output(TensorDict(action=torch.tensor([0.0, 2.0])), env)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: The policy's 'action' is outside the env's action bounds: action[1] = 2 is not in [-1, 1] ...
     """
+    if action_bounds not in ("raise", "warn", "ignore"):
+        raise ValueError(f"action_bounds must be 'raise', 'warn' or 'ignore', got {action_bounds!r}.")
     key = env.action_key
     if tensordict is None or key not in tensordict.keys(True):
         keys = sorted(map(str, tensordict.keys(True, True))) if tensordict is not None else []
@@ -204,17 +289,34 @@ def check_policy_output(tensordict: TensorDictBase | None, env: EnvBase, *, wher
         )
     if not torch.isfinite(action).all():
         raise ValueError(f"The policy's {key!r} is not finite{where}: {action}.")
+    if action_bounds == "ignore":
+        return
+    problem = action_bounds_violation(action, env.action_spec, key, where)
+    if problem is None:
+        return
+    if action_bounds == "raise":
+        raise ValueError(problem)
+    warnings.warn(problem, UserWarning, stacklevel=2)
 
 
 class _CheckedPolicy(TensorDictModuleBase):
     """Runs the policy and checks its action at every step, so a bad action stops the episode."""
 
-    def __init__(self, policy: TensorDictModuleBase, env: EnvBase, episode: int, seed: int):
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        env: EnvBase,
+        episode: int,
+        seed: int,
+        action_bounds: ActionBoundsMode = "raise",
+    ):
         super().__init__()
         self.policy = policy
         self.env = env
         self.episode = episode
         self.seed = seed
+        self.action_bounds = action_bounds
+        self.warned = False
         self.in_keys = list(getattr(policy, "in_keys", ["observation"]))
         self.out_keys = list(getattr(policy, "out_keys", [env.action_key]))
 
@@ -224,9 +326,20 @@ class _CheckedPolicy(TensorDictModuleBase):
             out = tensordict
         step = tensordict.get("step_count", None)
         step = int(step.reshape(-1)[0]) if step is not None else -1
+        where = f" at step {step} of episode {self.episode} (seed {self.seed})"
         check_policy_output(
-            out, self.env, where=f" at step {step} of episode {self.episode} (seed {self.seed})"
+            out, self.env, where=where, action_bounds="raise" if self.action_bounds == "raise" else "ignore"
         )
+        if self.action_bounds == "warn" and not self.warned:  # once per episode, not at every step
+            key = self.env.action_key
+            problem = action_bounds_violation(out.get(key), self.env.action_spec, key, where)
+            if problem is not None:
+                self.warned = True
+                warnings.warn(
+                    f"{problem} Later out-of-bounds actions of this episode are not reported.",
+                    UserWarning,
+                    stacklevel=2,
+                )
         return out
 
 
@@ -251,6 +364,7 @@ def evaluate(
     return_rollouts: bool = False,
     env: EnvBase | None = None,
     num_threads: int | None = 1,
+    action_bounds: ActionBoundsMode = "raise",
 ) -> EvalResult:
     """Evaluates ``policy`` for ``episodes`` episodes with deterministic actions.
 
@@ -266,7 +380,8 @@ def evaluate(
         task: a task name or :class:`~torchrl_mcnn.tasks.TaskSpec`.
         episodes: the number of episodes.
         seed: the first episode's seed.
-        device: the env's device (the policy must already live there).
+        device: the env's device (the policy must already live there); ``"cuda"`` on a machine
+            without CUDA is a ``ValueError`` saying so.
         ref_min: reference min return for the normalized score; defaults to the task's (PointMaze
             references come from the dataset metadata, ``ref_min_score``).
         ref_max: reference max return; as ``ref_min``.
@@ -278,27 +393,40 @@ def evaluate(
             feeds the policy one observation at a time, where extra threads only add
             synchronisation: on a loaded 2-core machine a 20k-point 1-NN step took ~6 ms with 2
             threads against ~0.06 ms with 1. ``None`` leaves the setting alone.
+        action_bounds: what an action outside the env's action-spec bounds (beyond a ``1e-6``
+            relative tolerance) does: ``"raise"`` (default) stops with a ``ValueError`` naming the
+            bounds, the value, the step, episode and seed; ``"warn"`` emits one ``UserWarning`` per
+            episode and lets the env clip it, as gymnasium's envs do; ``"ignore"`` lets it pass.
 
     Returns:
         An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available.
 
     Raises:
-        ValueError: for an unknown task, ``episodes < 1``, or a wrongly shaped or non-finite action (the
-            message names the step, episode and seed).
+        ValueError: for an unknown task, ``episodes < 1``, an unavailable ``device``, or a wrongly
+            shaped, non-finite or (``action_bounds="raise"``) out-of-bounds action (the message names
+            the step, episode and seed).
         KeyError: if the policy writes no ``"action"``.
 
     Examples:
         >>> import torch
         >>> from tensordict.nn import TensorDictModule
-        >>> net = torch.nn.Linear(8, 2)
+        >>> net = torch.nn.Sequential(torch.nn.Linear(8, 2), torch.nn.Tanh())  # actions in [-1, 1]
         >>> policy = TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
         >>> r = evaluate(policy, "pointmaze-umaze", episodes=1, seed=3)
         >>> r.lengths, r.normalized  # no PointMaze references unless ref_min/ref_max are given
         ([300], None)
+        >>> big = TensorDictModule(lambda o: torch.full((*o.shape[:-1], 2), 3.0), ["observation"], ["action"])
+        >>> evaluate(big, "pointmaze-umaze", episodes=1)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: The policy's 'action' is outside the env's action bounds at step 0 of episode 0 (seed 0): ...
     """
     spec = resolve_task(task)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}.")
+    if action_bounds not in ("raise", "warn", "ignore"):
+        raise ValueError(f"action_bounds must be 'raise', 'warn' or 'ignore', got {action_bounds!r}.")
+    device = check_device(device)
     own_env = env is None
     if env is None:
         env = make_env(spec, device=device)
@@ -329,7 +457,7 @@ def evaluate(
                 td0 = env.reset(seed=episode_seed)
                 rollout = env.rollout(
                     max_steps=horizon,
-                    policy=_CheckedPolicy(policy, env, i, episode_seed),
+                    policy=_CheckedPolicy(policy, env, i, episode_seed, action_bounds),
                     tensordict=td0,
                     auto_reset=False,
                     break_when_any_done=True,
@@ -413,7 +541,7 @@ def evaluate_many(
     env = kwargs.pop("env", None)
     own_env = env is None
     if env is None:
-        env = make_env(spec, device=kwargs.get("device", "cpu"))
+        env = make_env(spec, device=check_device(kwargs.get("device", "cpu")))
     try:
         return {name: evaluate(policy, spec, env=env, **kwargs) for name, policy in policies.items()}
     finally:
