@@ -88,7 +88,7 @@ def test_actor_state_dict_gives_identical_actions(bank, tmp_path):
     q = TensorDict({"observation": torch.randn(16, 6)}, [16])
     a = actor(q.clone())["action"]
     torch.save(actor.state_dict(), tmp_path / "actor.pt")
-    other_bank = MemoryBank.from_tensors(torch.randn(7, 6), torch.randn(7, 2))
+    other_bank = MemoryBank.from_tensors(torch.randn(7, 6), torch.rand(7, 2) * 4 - 2)
     fresh = MCNNActor(other_bank, action_spec=SPEC)
     fresh.load_state_dict(torch.load(tmp_path / "actor.pt"))
     assert torch.equal(fresh(q.clone())["action"], a)
@@ -106,13 +106,16 @@ def test_actor_errors(bank):
         MCNNActor(bank, action_spec=Bounded(-1.0, 1.0, shape=(3,)))
     with pytest.raises(ValueError, match="lipschitz"):
         MCNNActor(bank, lipschitz=0.0)
-    actor = MCNNActor(bank)
+    # the bank's actions span [-2, 2]: with the default bounds [-1, 1] the actor would return them anyway
+    with pytest.raises(ValueError, match=r"memory actions lie outside the action bounds .* not in \[-1, 1\]"):
+        MCNNActor(bank)
+    actor = MCNNActor(bank, action_spec=SPEC)
     with pytest.raises(ValueError, match=r"'observation' has shape \(2, 5\)"):
         actor(TensorDict({"observation": torch.zeros(2, 5)}, [2]))
     with pytest.raises(KeyError, match="no 'observation' entry"):
         actor(TensorDict({"obs": torch.zeros(2, 6)}, [2]))
     with pytest.raises(ValueError, match="network output has shape"):
-        MCNNActor(bank, nn.Linear(6, 3))(TensorDict({"observation": torch.zeros(2, 6)}, [2]))
+        MCNNActor(bank, nn.Linear(6, 3), action_spec=SPEC)(TensorDict({"observation": torch.zeros(2, 6)}, [2]))
     with pytest.raises(ValueError, match="new bank has obs/action sizes"):
         actor.set_memories(MemoryBank.from_tensors(torch.zeros(3, 4), torch.zeros(3, 2)))
 

@@ -78,22 +78,30 @@ def test_mcnn_loss_value_and_reduction():
 
 
 @pytest.mark.parametrize("which", ["bcloss", "mcnnloss"])
-def test_rebuilt_memories_are_visible_to_an_existing_loss(which):
+@pytest.mark.parametrize("new_size", [20, 50])
+def test_rebuilt_memories_are_visible_to_an_existing_loss(which, new_size):
     g = torch.Generator().manual_seed(0)
     obs, act = torch.randn(200, 4, generator=g), torch.rand(200, 2, generator=g) * 2 - 1
     actor = MCNNActor(build_memories(obs, act, method="random", num_memories=20, seed=0))
     loss = BCLoss(actor, loss_function="mse") if which == "bcloss" else MCNNLoss(actor)
-    rebuilt = build_memories(obs, act, method="random", num_memories=50, seed=1)
+    rebuilt = build_memories(obs, act, method="random", num_memories=new_size, seed=1)
     fresh = [i for i in rebuilt.indices.tolist() if i not in set(actor.memory_bank.indices.tolist())]
     td = TensorDict({"observation": obs[fresh], "action": act[fresh]}, [len(fresh)])
     with torch.no_grad():
         before = float(loss(td.clone())["loss_bc"])
     actor.set_memories(rebuilt)
+    if which == "bcloss" and new_size != 20:
+        # BCLoss keeps the tensors of the old 20 memories: the lookup through them refuses to run
+        with pytest.raises(RuntimeError, match="holds 20 memories but the bank was rebuilt with 50"):
+            loss(td.clone())
+        return
     with torch.no_grad():
         after = float(loss(td.clone())["loss_bc"])
     # the new memories sit exactly at these observations: w = 1 and the loss is 0
     assert before > 1e-3
     assert after == pytest.approx(0.0, abs=1e-10)
+    if which == "mcnnloss":  # the loss's own state follows the actor's resized bank
+        assert loss.state_dict()["actor_network_params.module.0.memory_bank.observations"].shape[0] == new_size
 
 
 def test_mcnn_loss_errors():

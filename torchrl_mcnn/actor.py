@@ -24,6 +24,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Sequence
 from typing import Literal
 
@@ -34,8 +35,15 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_mcnn.functional import SquashName, check_blend_inputs, memory_weight, squash
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.functional import (
+    SquashName,
+    check_blend_inputs,
+    check_real,
+    check_squash,
+    memory_weight,
+    squash,
+)
+from torchrl_mcnn.memory_bank import MemoryBank, load_or_restore
 
 __all__ = [
     "MemoryLookup",
@@ -48,6 +56,8 @@ __all__ = [
     "MEMORY_KEYS",
     "memory_key_path",
 ]
+
+logger = logging.getLogger(__name__)
 
 #: Keys the lookup writes (relative to its ``memory_key`` prefix).
 MEMORY_KEYS = ("index", "distance", "action")
@@ -240,19 +250,61 @@ class MCNNBlend(TensorDictModuleBase):
         out_key: NestedKey = "action",
     ):
         super().__init__()
-        if lamda < 0:
-            raise ValueError(f"lamda must be >= 0, got {lamda}.")
-        if lipschitz <= 0:
-            raise ValueError(f"lipschitz (L) must be > 0, got {lipschitz}.")
         self.action_scaler = action_scaler
-        self.lamda = float(lamda)
-        self.lipschitz = float(lipschitz)
-        self.squash = squash
+        # lambda and L define the policy: buffers, so they are saved, loaded and synced with the weights
+        self.register_buffer("lamda", torch.tensor(check_real("lamda", lamda, low=0.0), dtype=action_scaler.low.dtype))
+        self.register_buffer(
+            "lipschitz", torch.tensor(check_real("lipschitz", lipschitz, low=0.0, low_inclusive=False),
+                                      dtype=action_scaler.low.dtype)
+        )
+        self.squash = check_squash(squash)
         #: slope of the leaky clip; 0 except while a loss anneals it (see :meth:`beta_context`).
         self.beta = 0.0
         self.memory_key = memory_key
         self.in_keys = [memory_key_path(memory_key, "action"), memory_key_path(memory_key, "distance"), raw_key]
         self.out_keys = [out_key, memory_key_path(memory_key, "weight")]
+
+    def __setattr__(self, name, value):
+        # `blend.lamda = 3.0` writes the buffer in place, so functional copies (a loss's) see it too;
+        # assigning a tensor replaces the buffer as usual (that is what `to_module` does).
+        if name in ("lamda", "lipschitz") and name in self.__dict__.get("_buffers", {}) and not isinstance(
+            value, torch.Tensor
+        ):
+            low_inclusive = name == "lamda"
+            value = check_real(name, value, low=0.0, low_inclusive=low_inclusive)
+            with torch.no_grad():
+                self._buffers[name].fill_(value)
+            return
+        super().__setattr__(name, value)
+
+    def get_extra_state(self) -> dict:
+        return {"squash": self.squash}
+
+    def set_extra_state(self, state) -> None:
+        squash_kind = state.get("squash") if isinstance(state, dict) else None
+        self.squash = check_squash(squash_kind)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        for name, low_inclusive in (("lamda", True), ("lipschitz", False)):
+            key = prefix + name
+            if key not in state_dict:
+                continue
+            value = state_dict[key]
+            try:
+                loaded = check_real(name, value.item() if isinstance(value, torch.Tensor) and value.numel() == 1
+                                    else value, low=0.0, low_inclusive=low_inclusive)
+            except (TypeError, ValueError) as err:
+                error_msgs.append(f"MCNNBlend at {prefix!r}: the saved {name} is not valid: {err}")
+                return
+            current = float(getattr(self, name))
+            if loaded != current:
+                logger.info("MCNNBlend: loading %s=%g (the module had %g)", name, loaded, current)
+        extra = prefix + "_extra_state"
+        if extra in state_dict and isinstance(state_dict[extra], dict):
+            saved = state_dict[extra].get("squash")
+            if saved != self.squash:
+                logger.info("MCNNBlend: loading squash=%r (the module had %r)", saved, self.squash)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     @contextlib.contextmanager
     def beta_context(self, beta: float):
@@ -367,6 +419,100 @@ class MCNNActor(TensorDictSequential):
             memory_key=memory_key, out_key=out_key,
         )
         super().__init__(lookup, scaler_obs, net, blend)
+        dtype = memory_bank.observations.dtype
+        if dtype != scaler.low.dtype:
+            # a float64 bank (float64 data) gets float64 bounds, scaler and blend; and the default MLP
+            scaler.to(dtype)
+            blend.to(dtype)
+            if backbone is None:
+                net.to(dtype)
+        self._check_memory_actions()
+
+    # ------------------------------------------------------------------ saving and loading
+    def _check_memory_actions(self) -> None:
+        """Raises if a memory action lies outside the action bounds (the policy would return it)."""
+        bank, scaler = self.memory_bank, self.blend.action_scaler
+        if not bank.is_built:
+            return
+        act, low, high = bank.actions, scaler.low, scaler.high
+        tol = 1e-5 * (high - low)
+        outside = (act < low - tol) | (act > high + tol)
+        if outside.any():
+            row, dim = (int(i) for i in outside.nonzero()[0])
+            raise ValueError(
+                f"MCNNActor: {int(outside.any(-1).sum())} of {bank.num_memories} memory actions lie outside the "
+                f"action bounds (first: memory {row}, dim {dim}: {float(act[row, dim]):.4g} not in "
+                f"[{float(low[dim]):.4g}, {float(high[dim]):.4g}]). At a memory the policy returns its action: "
+                "clip the dataset's actions to the bounds, or pass the env's action_spec."
+            )
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Loads weights, memories, ``lamda``, ``L`` and ``squash``; on any error the actor is left unchanged.
+
+        The memory bank may have another size than the actor's (it is resized). The loaded memory
+        actions are checked against the loaded action bounds.
+        """
+
+        def load(sd, strict: bool = True, assign: bool = False):
+            out = TensorDictSequential.load_state_dict(self, sd, strict=strict, assign=assign)
+            self._check_memory_actions()
+            return out
+
+        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+
+    @classmethod
+    def from_state_dict(
+        cls,
+        state_dict,
+        backbone: nn.Module | TensorDictModuleBase | None = None,
+        *,
+        num_cells: Sequence[int] | None = None,
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "action",
+        memory_key: NestedKey = "memory",
+    ) -> MCNNActor:
+        """An actor rebuilt from a saved ``actor.state_dict()``: memories, bounds, ``lamda``, ``L``, ``squash``, weights.
+
+        No dummy bank is needed: the bank is sized from the saved one. For the default MLP the
+        hidden sizes are read from the saved weights (or pass ``num_cells``); a custom backbone
+        must be passed, built as it was.
+
+        Raises:
+            KeyError: if the state_dict is not an ``MCNNActor``'s (the message names the missing key).
+            RuntimeError: if it does not load (e.g. a backbone that does not match).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_mcnn import MCNNActor, build_memories
+            >>> actor = MCNNActor(build_memories(torch.randn(50, 3), torch.rand(50, 2), method="random"), lamda=2.0)
+            >>> clone = MCNNActor.from_state_dict(actor.state_dict())
+            >>> float(clone.blend.lamda), clone.memory_bank.num_memories
+            (2.0, 5)
+        """
+        bank = MemoryBank.from_state_dict(state_dict, prefix="module.0.memory_bank.")
+        for key in ("module.3.action_scaler.low", "module.3.action_scaler.high"):
+            if key not in state_dict:
+                raise KeyError(f"MCNNActor.from_state_dict: no {key!r} in the state_dict; is it an MCNNActor's?")
+        if backbone is None and num_cells is None:
+            layers = sorted(
+                (int(k.split(".")[3]), v) for k, v in state_dict.items()
+                if k.startswith("module.2.module.") and k.endswith(".weight") and k.split(".")[3].isdigit()
+            )
+            if not layers:
+                raise KeyError("MCNNActor.from_state_dict: no default-MLP weights under 'module.2.module.'; pass the backbone.")
+            num_cells = [w.shape[0] for _, w in layers[:-1]]
+        extra = state_dict.get("module.3._extra_state") or {}
+        actor = cls(
+            bank, backbone, action_low=state_dict["module.3.action_scaler.low"],
+            action_high=state_dict["module.3.action_scaler.high"],
+            lamda=float(state_dict.get("module.3.lamda", 10.0)),
+            lipschitz=float(state_dict.get("module.3.lipschitz", 1.0)),
+            squash=extra.get("squash", "hard") if isinstance(extra, dict) else "hard",
+            num_cells=num_cells if num_cells is not None else (256, 256),
+            in_key=in_key, out_key=out_key, memory_key=memory_key,
+        )
+        actor.load_state_dict(state_dict)
+        return actor
 
     # named access to the parts
     @property
@@ -402,6 +548,14 @@ class MCNNActor(TensorDictSequential):
             raise ValueError(
                 f"set_memories: new bank has obs/action sizes {(bank.obs_dim, bank.action_dim)}, the actor "
                 f"was built for {(self.memory_bank.obs_dim, self.memory_bank.action_dim)}."
+            )
+        scaler = self.blend.action_scaler
+        tol = 1e-5 * (scaler.high - scaler.low)
+        act = bank.actions.to(scaler.low)
+        if ((act < scaler.low - tol) | (act > scaler.high + tol)).any():
+            raise ValueError(
+                f"set_memories: memory actions span [{float(act.min()):.4g}, {float(act.max()):.4g}], outside the "
+                f"actor's action bounds [{scaler.low.min().item():.4g}, {scaler.high.max().item():.4g}]; clip them first."
             )
         self.memory_bank.set_memories(
             bank.observations, bank.actions, indices=bank.indices, loc=bank.loc, scale=bank.scale, eps=0.0

@@ -109,7 +109,7 @@ class VINNActor(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         idx, dist = self.memory_bank.knn(tensordict.get(self.in_keys[0]), self.k, key=str(self.in_keys[0]))
         weights = torch.softmax(-dist, dim=-1)
-        actions = self.memory_bank._live["actions"][idx]
+        actions = self.memory_bank.actions[idx]
         tensordict.set(self.out_keys[0], (weights.unsqueeze(-1) * actions).sum(-2))
         tensordict.set(self.out_keys[1], idx[..., 0])
         tensordict.set(self.out_keys[2], dist[..., :1])

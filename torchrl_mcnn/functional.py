@@ -36,9 +36,50 @@ __all__ = [
     "check_blend_inputs",
     "squash",
     "SquashName",
+    "SQUASH_NAMES",
+    "check_real",
+    "check_squash",
 ]
 
 SquashName = Literal["hard", "leaky", "tanh", "none"]
+SQUASH_NAMES: tuple[str, ...] = ("hard", "leaky", "tanh", "none")
+
+
+def check_real(name: str, value, *, low: float | None = None, low_inclusive: bool = True) -> float:
+    """``value`` as a finite float, checked against a lower bound; a clear error naming ``name`` otherwise.
+
+    Raises:
+        TypeError: if ``value`` is not a real number (a string, ``None``, a bool, a tensor of several elements).
+        ValueError: if it is NaN, infinite or below the bound.
+
+    Examples:
+        >>> check_real("lamda", 10)
+        10.0
+        >>> check_real("lamda", float("inf"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: lamda must be finite, got inf...
+    """
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, (int, float)) and not hasattr(value, "__float__"):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}.")
+    if isinstance(value, str):
+        raise TypeError(f"{name} must be a real number, got str {value!r}.")
+    value = float(value)
+    if not math.isfinite(value):
+        hint = " (for 'network only' use a large finite lamda, e.g. 1e9)" if name == "lamda" else ""
+        raise ValueError(f"{name} must be finite, got {value}{hint}.")
+    if low is not None and (value < low or (value == low and not low_inclusive)):
+        raise ValueError(f"{name} must be {'>=' if low_inclusive else '>'} {low:g}, got {value:g}.")
+    return value
+
+
+def check_squash(kind) -> str:
+    """``kind`` if it is a known squash name, else a ``ValueError`` listing them."""
+    if kind not in SQUASH_NAMES:
+        raise ValueError(f"Unknown squash {kind!r}; expected one of {', '.join(map(repr, SQUASH_NAMES))}.")
+    return kind
 
 
 def clip_beta(x: torch.Tensor, beta: float | torch.Tensor = 0.0) -> torch.Tensor:

@@ -23,10 +23,10 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import _reduce
 
 from torchrl_mcnn.actor import MCNNActor
 from torchrl_mcnn.functional import beta_schedule, squash
+from torchrl_mcnn.memory_bank import load_or_restore
 
 __all__ = ["MCNNLoss"]
 
@@ -49,7 +49,8 @@ class MCNNLoss(LossModule):
 
     Keyword Args:
         loss_function: ``"l2"`` (MSE, default), ``"l1"`` or ``"smooth_l1"``.
-        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
+        reduction: ``"mean"`` (default; ``None`` means ``"mean"``, as in torchrl's losses), ``"sum"``
+            or ``"none"``. Masked rows never count: ``"mean"`` divides by the number of valid elements.
         beta_schedule: ``"official"`` (default), ``"constant"`` or ``"zero"``.
         beta: the starting (or constant) beta, default 0.99.
         beta_warmup_steps: length of the annealing (official: 100).
@@ -71,11 +72,16 @@ class MCNNLoss(LossModule):
             action: the expert action (input) and the actor's prediction key. Default ``"action"``.
             memory_weight: the blend weight the actor writes. Default ``("memory", "weight")``.
             memory_distance: the nearest-memory distance. Default ``("memory", "distance")``.
+            pad_mask: as in torchrl's ``BCLoss``: a boolean entry marking padded rows or action
+                elements (``True`` = padded) to leave out of the loss. Default ``None`` (none).
+                TorchRL's automatic masks (``("collector", "mask")``, ``shifted_valid``) are
+                honoured as well, through ``LossModule._reduce_loss``.
         """
 
         action: NestedKey = "action"
         memory_weight: NestedKey = ("memory", "weight")
         memory_distance: NestedKey = ("memory", "distance")
+        pad_mask: NestedKey | None = None
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -89,7 +95,7 @@ class MCNNLoss(LossModule):
         actor_network: MCNNActor,
         *,
         loss_function: Literal["l2", "mse", "l1", "smooth_l1"] = "l2",
-        reduction: Literal["mean", "sum", "none"] = "mean",
+        reduction: Literal["mean", "sum", "none"] | None = "mean",
         beta_schedule: Literal["official", "constant", "zero"] = "official",
         beta: float = 0.99,
         beta_warmup_steps: int = 100,
@@ -107,6 +113,8 @@ class MCNNLoss(LossModule):
             raise ValueError(f"Unknown beta_schedule {beta_schedule!r}; use 'official', 'constant' or 'zero'.")
         if train_on not in ("blend", "network"):
             raise ValueError(f"Unknown train_on {train_on!r}; use 'blend' or 'network'.")
+        if reduction is None:
+            reduction = "mean"
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"Unknown reduction {reduction!r}; use 'mean', 'sum' or 'none'.")
         super().__init__()
@@ -129,7 +137,10 @@ class MCNNLoss(LossModule):
     @property
     def in_keys(self):
         if self._in_keys is None:
-            self._in_keys = list(dict.fromkeys([self.tensor_keys.action, *self.actor_network.in_keys]))
+            keys = [self.tensor_keys.action, *self.actor_network.in_keys]
+            if self.tensor_keys.pad_mask is not None:
+                keys.append(self.tensor_keys.pad_mask)
+            self._in_keys = list(dict.fromkeys(keys))
         return self._in_keys
 
     @in_keys.setter
@@ -155,12 +166,69 @@ class MCNNLoss(LossModule):
             return (pred - target).abs()
         return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none")
 
+    # ------------------------------------------------------------------ the actor's memories
+    _BANK_PREFIX = ("module", "0", "memory_bank")
+
+    def _follow_actor_memories(self) -> None:
+        """Points this loss's copy of the memory bank at the actor's, if the actor's was resized since.
+
+        Same-size rebuilds are written in place and shared already; a resize reallocates the
+        actor's buffers, which a functional copy would otherwise never see.
+        """
+        bank, params = self.actor_network.memory_bank, self.actor_network_params
+        for name, own in bank.named_buffers(recurse=False):
+            key = (*self._BANK_PREFIX, name)
+            held = params.get(key, None)
+            if held is not None and held.shape != own.shape:
+                params.set(key, own.to(device=held.device, dtype=held.dtype))
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Loads the loss (a bank of any size included); on any error the loss and its actor are left unchanged."""
+        prefix = "actor_network_params." + ".".join(self._BANK_PREFIX) + "."
+
+        def load(sd, strict: bool = True, assign: bool = False):
+            bank_state = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+            if bank_state:
+                # size the actor's bank to the saved one (validating it), then point our copy at it
+                self.actor_network.memory_bank.load_state_dict(bank_state, strict=False)
+                self._follow_actor_memories()
+            out = LossModule.load_state_dict(self, sd, strict=strict, assign=assign)
+            self.actor_network._check_memory_actions()
+            return out
+
+        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+
+    def _pad_valid(self, tensordict: TensorDictBase, loss: torch.Tensor) -> torch.Tensor | None:
+        """``~pad_mask`` (the elements that are not padding), as torchrl's ``BCLoss`` reads it."""
+        if self.tensor_keys.pad_mask is None:
+            return None
+        pad = tensordict.get(self.tensor_keys.pad_mask, None)
+        if pad is None:
+            return None
+        if pad.dtype != torch.bool:
+            raise TypeError(
+                f"MCNNLoss: pad_mask {self.tensor_keys.pad_mask!r} must be boolean (True = padded), got {pad.dtype}."
+            )
+        return ~pad
+
+    def _valid_mask(self, tensordict: TensorDictBase, loss: torch.Tensor) -> torch.Tensor | None:
+        """The elements that count: not padded, and valid under TorchRL's automatic masks (as ``_reduce_loss``)."""
+        pad_valid = self._pad_valid(tensordict, loss)
+        mask = None if pad_valid is None else self._expand_loss_mask(pad_valid, loss)
+        for key in self._loss_mask_keys():
+            auto = tensordict.get(key, None)
+            if auto is not None:
+                auto = self._expand_loss_mask(auto.bool(), loss)
+                mask = auto if mask is None else mask & auto
+        return mask
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes ``loss_bc`` and the diagnostics; steps the beta schedule when training."""
         action_key = self.tensor_keys.action
         if action_key not in tensordict.keys(True, True):
             raise KeyError(f"MCNNLoss: the batch has no expert action at {action_key!r}.")
+        self._follow_actor_memories()
         tensordict = tensordict.copy()
         expert = tensordict.get(action_key)
         training = self.training and torch.is_grad_enabled()
@@ -169,31 +237,50 @@ class MCNNLoss(LossModule):
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             with blend.beta_context(beta), self.actor_network.lookup.reuse_context(self.reuse_memory_keys):
                 out = self.actor_network(tensordict)
-        if self.train_on == "network":
-            raw = out.get(blend.in_keys[2])
-            pred = blend.action_scaler.unnormalize(blend.lipschitz * squash(raw, blend.squash, beta))
-        else:
-            pred = out.get(blend.out_keys[0])
-        if pred.shape != expert.shape:
-            raise ValueError(
-                f"MCNNLoss: the actor's action has shape {tuple(pred.shape)} but the expert action {action_key!r} "
-                f"has shape {tuple(expert.shape)}."
-            )
-        if self.normalize_actions:
-            scaler = blend.action_scaler
-            pred, expert = scaler.normalize(pred), scaler.normalize(expert)
+            if self.train_on == "network":
+                raw = out.get(blend.in_keys[2])
+                pred = blend.action_scaler.unnormalize(blend.lipschitz * squash(raw, blend.squash, beta))
+            else:
+                pred = out.get(blend.out_keys[0])
+            if pred.shape != expert.shape:
+                raise ValueError(
+                    f"MCNNLoss: the actor's action has shape {tuple(pred.shape)} but the expert action "
+                    f"{action_key!r} has shape {tuple(expert.shape)}."
+                )
+            if self.normalize_actions:
+                scaler = blend.action_scaler
+                pred, expert = scaler.normalize(pred), scaler.normalize(expert)
         loss = self._distance(pred, expert)  # elementwise, as BCLoss's MSE
-        loss = _reduce(loss, self.reduction)
+        mask = self._valid_mask(out, loss)
+        bad = ~torch.isfinite(expert)
+        if mask is not None:
+            bad &= mask
+        if bad.any():
+            row = bad.nonzero()[0].tolist()
+            raise ValueError(
+                f"MCNNLoss: the expert action {action_key!r} contains NaN or inf (first at index {row}); "
+                "clean the dataset, or mark those rows with pad_mask."
+            )
+        # TorchRL's reduction: pad_mask as BCLoss passes it, the automatic masks read from the batch
+        loss = self._reduce_loss(loss, tensordict=out, mask=self._pad_valid(out, loss))
         weight = out.get(self.tensor_keys.memory_weight).detach()
         distance = out.get(self.tensor_keys.memory_distance).detach()
         if training:
             self.step += 1
+        row_mask = None if mask is None else mask.reshape(*weight.shape[:-1], -1).any(-1, keepdim=True)
         return TensorDict(
             {
                 "loss_bc": loss,
-                "memory_weight": weight.mean(),
-                "memory_distance": distance.mean(),
+                "memory_weight": _masked_mean(weight, row_mask),
+                "memory_distance": _masked_mean(distance, row_mask),
                 "beta": torch.tensor(beta),
             },
             batch_size=[],
         )
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return x.mean()
+    mask = mask.expand_as(x)
+    return torch.where(mask, x, torch.zeros_like(x)).sum() / mask.sum().clamp_min(1)

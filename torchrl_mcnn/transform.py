@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Composite, ReplayBuffer, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_mcnn.actor import MEMORY_KEYS, MemoryLookup, memory_key_path
@@ -51,7 +51,7 @@ def collect_pairs(
     """
     if isinstance(data, TensorDictBase):
         td = data
-    elif hasattr(data, "storage") and hasattr(data, "__len__"):
+    elif isinstance(data, ReplayBuffer):
         n = len(data)
         if n == 0:
             raise ValueError("collect_pairs: the replay buffer is empty; extend it with data first.")
@@ -132,9 +132,12 @@ class MemoryTransform(Transform):
             obs, act, method=method, fraction=fraction, num_memories=num_memories, seed=seed,
             distance_space=self.memory_bank.distance_space, **kwargs,
         )
+        if not self.memory_bank.is_built and obs.is_floating_point():
+            # an empty bank takes the data's dtype (a float64 env gives a float64 bank), not float32
+            self.memory_bank.to(obs.dtype)
+        bank_dtype = self.memory_bank.observations.dtype
         self.memory_bank.set_memories(
-            built.observations.to(self.memory_bank.observations.dtype),
-            built.actions.to(self.memory_bank.observations.dtype),
+            built.observations.to(bank_dtype), built.actions.to(bank_dtype),
             indices=built.indices, loc=built.loc, scale=built.scale, eps=0.0,
         )
         logger.info("MemoryTransform: built %d memories with %s", self.memory_bank.num_memories, method)
