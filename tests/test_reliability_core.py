@@ -182,6 +182,11 @@ def test_collector_weight_sync_in_process_and_multiprocess(pairs):
         multi.update_policy_weights_()
         next(it)  # a batch may already be in flight with the old weights
         check(next(it))
+        # the workers' weights live in fixed-size shared memory: a resized bank cannot be synced,
+        # and the sync says so instead of running the old memories
+        a.load_state_dict(_actor(pairs, 2, n=100).state_dict())
+        with pytest.raises(RuntimeError, match="300.*100|100.*300"):
+            multi.update_policy_weights_()
     finally:
         multi.shutdown()
 
