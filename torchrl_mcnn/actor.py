@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -53,6 +54,9 @@ __all__ = [
     "MLPBCActor",
     "ActionScaler",
     "make_mlp",
+    "input_normalization",
+    "INPUT_NORMS",
+    "knn_memory_term",
     "MEMORY_KEYS",
     "memory_key_path",
 ]
@@ -137,6 +141,9 @@ class MemoryLookup(TensorDictModuleBase):
             env rollouts: ``step_mdp`` carries the previous step's keys over, so they would be
             stale. :class:`~torchrl_mcnn.loss.MCNNLoss` switches it on only inside its forward
             (``reuse_memory_keys=True``), where the keys come from the replay buffer.
+        k: nearest memories to write. ``k = 1`` (default) writes only the nearest one; for
+            ``k > 1`` the ``k`` nearest (sorted) also go under ``(memory_key, "neighbors", ...)``
+            with shapes ``(*B, k)`` and ``(*B, k, A)``, for the k-nearest-memory blend.
     """
 
     def __init__(
@@ -145,13 +152,26 @@ class MemoryLookup(TensorDictModuleBase):
         in_key: NestedKey = "observation",
         memory_key: NestedKey = "memory",
         reuse: bool = False,
+        k: int = 1,
     ):
         super().__init__()
         self.memory_bank = memory_bank
         self.in_keys = [in_key]
         self.memory_key = memory_key
-        self.out_keys = [memory_key_path(memory_key, k) for k in MEMORY_KEYS]
+        self.k = check_k(k)
+        self.out_keys = memory_out_keys(memory_key, self.k)
         self.reuse = reuse
+
+    def get_extra_state(self) -> dict:
+        return {"k": self.k}
+
+    def set_extra_state(self, state) -> None:
+        k = check_k(state.get("k", 1) if isinstance(state, dict) else None)
+        if k != self.k:
+            raise ValueError(
+                f"MemoryLookup: the saved module looks up k={k} memories, this one k={self.k} (k decides the "
+                "keys it writes); build the actor with that k, e.g. `MCNNActor.from_state_dict(state_dict)`."
+            )
 
     @contextlib.contextmanager
     def reuse_context(self, reuse: bool = True):
@@ -171,22 +191,101 @@ class MemoryLookup(TensorDictModuleBase):
             raise KeyError(
                 f"MemoryLookup: the input has no {in_key!r} entry (keys: {list(tensordict.keys(True, True))})."
             )
-        match = self.memory_bank.lookup(obs, key=str(in_key))
-        index_key, distance_key, action_key = self.out_keys
-        tensordict.set(index_key, match.index)
-        tensordict.set(distance_key, match.distance.unsqueeze(-1))
-        tensordict.set(action_key, match.action)
+        if self.k == 1:
+            match = self.memory_bank.lookup(obs, key=str(in_key))
+            index, distance, action = match.index, match.distance.unsqueeze(-1), match.action
+        else:
+            if self.k > self.memory_bank.num_memories:
+                raise ValueError(
+                    f"MemoryLookup: k={self.k} nearest memories requested but the bank holds "
+                    f"{self.memory_bank.num_memories}; use k <= {self.memory_bank.num_memories}."
+                )
+            idx, dist = self.memory_bank.knn(obs, self.k, key=str(in_key))
+            index, distance, action = idx[..., 0], dist[..., :1], self.memory_bank.actions[idx[..., 0]]
+        index_key, distance_key, action_key = self.out_keys[:3]
+        tensordict.set(index_key, index)
+        tensordict.set(distance_key, distance)
+        tensordict.set(action_key, action)
+        if self.k > 1:
+            n_index, n_distance, n_action = self.out_keys[3:]
+            tensordict.set(n_index, idx)
+            tensordict.set(n_distance, dist)
+            tensordict.set(n_action, self.memory_bank.actions[idx])
         return tensordict
 
 
+def check_k(k) -> int:
+    """``k`` (nearest memories) as a positive int, or a clear error."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"k (the number of nearest memories) must be an int >= 1, got {k!r}.")
+    return k
+
+
+def memory_out_keys(memory_key: NestedKey, k: int) -> list[tuple[str, ...]]:
+    """The keys a lookup with ``k`` neighbours writes: the nearest memory's, plus ``neighbors`` ones for k > 1."""
+    keys = [memory_key_path(memory_key, name) for name in MEMORY_KEYS]
+    if k > 1:
+        keys += [memory_key_path(memory_key_path(memory_key, "neighbors"), name) for name in MEMORY_KEYS]
+    return keys
+
+
+#: Input normalizations of a network (see :func:`input_normalization`).
+InputNorm = Literal["none", "zscore", "zscore_clip", "isotropic"]
+INPUT_NORMS: tuple[str, ...] = ("none", "zscore", "zscore_clip", "isotropic")
+
+
+def input_normalization(
+    observations: torch.Tensor, kind: InputNorm = "none", *, eps: float = 1e-3, clip: float = 5.0
+) -> tuple[torch.Tensor, torch.Tensor, float | None]:
+    """``(loc, scale, clip)`` of a network's input ``clamp((obs - loc) / scale, -clip, clip)``, fitted on data.
+
+    This is the *network's* input; where memories are searched is the bank's own z-scoring.
+
+    * ``"none"``: the raw observation (loc 0, scale 1), as d3rlpy's and CORL's BC without a scaler.
+    * ``"zscore"``: per-dimension mean and standard deviation (floored at ``eps``), the usual
+      observation normalization (torchrl ``ObservationNorm(standard_normal=True)``).
+    * ``"zscore_clip"``: z-score with the result clipped to ``[-clip, clip]`` (as SB3's
+      ``VecNormalize(clip_obs=...)``): a dimension that barely moves in the demos cannot send the
+      network far outside what it was trained on.
+    * ``"isotropic"``: one scale for every dimension (the root mean variance), which keeps the
+      geometry of the raw observation and only fixes its overall size.
+
+    Raises:
+        ValueError: for an unknown ``kind`` or observations that are not ``(N, D)`` with ``N >= 1``.
+
+    Examples:
+        >>> import torch
+        >>> obs = torch.tensor([[0.0, 10.0], [2.0, 10.1]])
+        >>> input_normalization(obs, "zscore")[1]
+        tensor([1.0000, 0.0500])
+        >>> input_normalization(obs, "none")[:2]
+        (tensor([0., 0.]), tensor([1., 1.]))
+    """
+    if kind not in INPUT_NORMS:
+        raise ValueError(f"Unknown input normalization {kind!r}; expected one of {', '.join(map(repr, INPUT_NORMS))}.")
+    if observations.ndim != 2 or observations.shape[0] == 0:
+        raise ValueError(f"input_normalization: observations must be (N, D) with N >= 1, got {tuple(observations.shape)}.")
+    d = observations.shape[-1]
+    if kind == "none":
+        return observations.new_zeros(d), observations.new_ones(d), None
+    loc = observations.mean(0)
+    std = observations.std(0, unbiased=False)
+    if kind == "isotropic":
+        return loc, std.pow(2).mean().sqrt().clamp_min(eps).expand(d).clone(), None
+    return loc, std.clamp_min(eps), (float(clip) if kind == "zscore_clip" else None)
+
+
 class ObservationScaler(TensorDictModuleBase):
-    """Writes the z-scored observation ``(obs - loc) / scale`` (the backbone's input).
+    """Writes the network's input ``clamp((obs - loc) / scale, -clip, clip)``.
+
+    ``loc``, ``scale`` and ``clip`` are buffers (saved with the weights; ``clip = inf`` is no clip).
 
     Args:
         loc: ``(D,)`` mean.
         scale: ``(D,)`` scale (already clamped).
         in_key: observation key.
-        out_key: where the z-scored observation goes.
+        out_key: where the normalized observation goes.
+        clip: optional bound on the normalized values.
     """
 
     def __init__(
@@ -195,10 +294,13 @@ class ObservationScaler(TensorDictModuleBase):
         scale: torch.Tensor,
         in_key: NestedKey = "observation",
         out_key: NestedKey = ("mcnn", "observation"),
+        clip: float | None = None,
     ):
         super().__init__()
         self.register_buffer("loc", loc.detach().clone())
         self.register_buffer("scale", scale.detach().clone())
+        clip = math.inf if clip is None else check_real("clip", clip, low=0.0, low_inclusive=False)
+        self.register_buffer("clip", torch.tensor(clip, dtype=self.loc.dtype))
         self.in_keys = [in_key]
         self.out_keys = [out_key]
 
@@ -218,7 +320,10 @@ class ObservationScaler(TensorDictModuleBase):
             raise ValueError(
                 f"{self.in_keys[0]!r} has shape {tuple(obs.shape)}, expected (*batch, {self.loc.shape[-1]})."
             )
-        tensordict.set(self.out_keys[0], (obs - self.loc) / self.scale)
+        x = (obs - self.loc) / self.scale
+        if torch.isfinite(self.clip):
+            x = x.clamp(-self.clip, self.clip)
+        tensordict.set(self.out_keys[0], x)
         return tensordict
 
 
@@ -227,6 +332,12 @@ class MCNNBlend(TensorDictModuleBase):
 
     Reads the memory action and distance and the raw backbone output; writes ``action`` and
     ``(memory_key, "weight")``.
+
+    With ``k > 1`` the memory term is the k-nearest-memory kernel of VINN: with ``kappa =
+    softmax(-d / T)`` over the ``k`` nearest memories (distances ``d_i``, actions ``a_i``),
+    ``a_m = sum_i kappa_i a_i`` and ``w = sum_i kappa_i exp(-lambda d_i)``. ``k = 1`` is exactly
+    the paper's blend; ``lambda = 0`` is VINN's action; the deviation from ``a_m`` is still at
+    most ``2 L (1 - w)`` (``a_m`` is a convex combination of in-bound actions).
 
     Args:
         action_scaler: maps between env and normalized action units.
@@ -237,6 +348,8 @@ class MCNNBlend(TensorDictModuleBase):
         raw_key: the backbone output key.
         memory_key: prefix of the memory keys.
         out_key: the action key.
+        k: nearest memories in the memory term (the lookup must write as many).
+        temperature: ``T`` of the kernel (VINN: 1, in z-scored distance units).
     """
 
     def __init__(
@@ -248,6 +361,8 @@ class MCNNBlend(TensorDictModuleBase):
         raw_key: NestedKey = ("mcnn", "raw_action"),
         memory_key: NestedKey = "memory",
         out_key: NestedKey = "action",
+        k: int = 1,
+        temperature: float = 1.0,
     ):
         super().__init__()
         self.action_scaler = action_scaler
@@ -258,10 +373,13 @@ class MCNNBlend(TensorDictModuleBase):
                                       dtype=action_scaler.low.dtype)
         )
         self.squash = check_squash(squash)
+        self.k = check_k(k)
+        self.temperature = check_real("temperature", temperature, low=0.0, low_inclusive=False)
         #: slope of the leaky clip; 0 except while a loss anneals it (see :meth:`beta_context`).
         self.beta = 0.0
         self.memory_key = memory_key
-        self.in_keys = [memory_key_path(memory_key, "action"), memory_key_path(memory_key, "distance"), raw_key]
+        source = memory_key if self.k == 1 else memory_key_path(memory_key, "neighbors")
+        self.in_keys = [memory_key_path(source, "action"), memory_key_path(source, "distance"), raw_key]
         self.out_keys = [out_key, memory_key_path(memory_key, "weight")]
 
     def __setattr__(self, name, value):
@@ -278,11 +396,20 @@ class MCNNBlend(TensorDictModuleBase):
         super().__setattr__(name, value)
 
     def get_extra_state(self) -> dict:
-        return {"squash": self.squash}
+        return {"squash": self.squash, "k": self.k, "temperature": self.temperature}
 
     def set_extra_state(self, state) -> None:
-        squash_kind = state.get("squash") if isinstance(state, dict) else None
-        self.squash = check_squash(squash_kind)
+        if not isinstance(state, dict):
+            raise ValueError(f"MCNNBlend: the saved extra state must be a dict, got {type(state).__name__}.")
+        squash_kind = check_squash(state.get("squash"))
+        k = check_k(state.get("k", 1))
+        if k != self.k:
+            raise ValueError(
+                f"MCNNBlend: the saved blend uses k={k} memories, this one k={self.k}; build the actor with that "
+                "k, e.g. `MCNNActor.from_state_dict(state_dict)`."
+            )
+        self.temperature = check_real("temperature", state.get("temperature", 1.0), low=0.0, low_inclusive=False)
+        self.squash = squash_kind
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
         for name, low_inclusive in (("lamda", True), ("lipschitz", False)):
@@ -291,8 +418,7 @@ class MCNNBlend(TensorDictModuleBase):
                 continue
             value = state_dict[key]
             try:
-                loaded = check_real(name, value.item() if isinstance(value, torch.Tensor) and value.numel() == 1
-                                    else value, low=0.0, low_inclusive=low_inclusive)
+                loaded = check_real(name, value, low=0.0, low_inclusive=low_inclusive)
             except (TypeError, ValueError) as err:
                 error_msgs.append(f"MCNNBlend at {prefix!r}: the saved {name} is not valid: {err}")
                 return
@@ -319,8 +445,12 @@ class MCNNBlend(TensorDictModuleBase):
         mem_action_key, distance_key, raw_key = self.in_keys
         mem_action = tensordict.get(mem_action_key)
         raw = tensordict.get(raw_key)
-        distance = check_blend_inputs(mem_action, tensordict.get(distance_key), raw)
-        w = memory_weight(distance, self.lamda)
+        if self.k == 1:
+            distance = check_blend_inputs(mem_action, tensordict.get(distance_key), raw)
+            w = memory_weight(distance, self.lamda)
+        else:
+            mem_action, w = knn_memory_term(mem_action, tensordict.get(distance_key), self.lamda, self.temperature)
+            check_blend_inputs(mem_action, w, raw)
         # mcnn_blend in normalized units, mapped back to env units. The map is affine and the weights
         # sum to 1, so unnormalize(a_m' w + (1 - w) L clip(g)) = a_m w + (1 - w) unnormalize(L clip(g)):
         # blending in env units is the same action, and exactly the memory's action where w = 1.
@@ -328,6 +458,34 @@ class MCNNBlend(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], mem_action * w + (1.0 - w) * network)
         tensordict.set(self.out_keys[1], w)
         return tensordict
+
+
+def knn_memory_term(
+    actions: torch.Tensor, distances: torch.Tensor, lamda: float | torch.Tensor, temperature: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k-nearest-memory term: ``(a_m, w)`` with ``kappa = softmax(-d / T)``, ``a_m = sum kappa_i a_i``, ``w = sum kappa_i exp(-lambda d_i)``.
+
+    Args:
+        actions: ``(*B, k, A)`` the neighbours' actions.
+        distances: ``(*B, k)`` their distances.
+        lamda: the weight decay.
+        temperature: the kernel's ``T``.
+
+    Returns:
+        ``a_m`` of shape ``(*B, A)`` and ``w`` of shape ``(*B, 1)``.
+
+    Raises:
+        ValueError: if the shapes do not line up (nothing is broadcast).
+    """
+    if actions.ndim < 2 or distances.shape != actions.shape[:-1]:
+        raise ValueError(
+            f"knn_memory_term: distances have shape {tuple(distances.shape)}, expected {tuple(actions.shape[:-1])} "
+            f"for neighbour actions of shape {tuple(actions.shape)}."
+        )
+    kappa = torch.softmax(-distances / temperature, dim=-1)
+    a_m = (kappa.unsqueeze(-1) * actions).sum(-2)
+    w = (kappa * memory_weight(distances, lamda)).sum(-1, keepdim=True)
+    return a_m, w
 
 
 def _wrap_backbone(
@@ -365,6 +523,11 @@ class MCNNActor(TensorDictSequential):
         in_key: observation key.
         out_key: action key.
         memory_key: prefix of the memory keys.
+        k: nearest memories in the memory term (1: the paper's; see :class:`MCNNBlend`).
+        kernel_temperature: the k-nearest-memory kernel's ``T``.
+        input_loc / input_scale / input_clip: the network's input normalization (see
+            :func:`input_normalization`). Default: the bank's z-scoring, no clip. The memory
+            search always uses the bank's own ``loc``/``scale``.
 
     Examples:
         >>> import torch
@@ -393,6 +556,11 @@ class MCNNActor(TensorDictSequential):
         in_key: NestedKey = "observation",
         out_key: NestedKey = "action",
         memory_key: NestedKey = "memory",
+        k: int = 1,
+        kernel_temperature: float = 1.0,
+        input_loc: torch.Tensor | None = None,
+        input_scale: torch.Tensor | None = None,
+        input_clip: float | None = None,
     ):
         if not isinstance(memory_bank, MemoryBank):
             raise TypeError(f"MCNNActor needs a MemoryBank, got {type(memory_bank).__name__}.")
@@ -411,12 +579,24 @@ class MCNNActor(TensorDictSequential):
                 f"action bounds have shape {tuple(scaler.low.shape)} but the memories hold actions of size {action_dim}."
             )
         norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
-        lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key)
-        scaler_obs = ObservationScaler(memory_bank.loc, memory_bank.scale, in_key=in_key, out_key=norm_key)
+        k = check_k(k)
+        if k > memory_bank.num_memories:
+            raise ValueError(f"MCNNActor: k={k} but the bank holds {memory_bank.num_memories} memories.")
+        lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, k=k)
+        scaler_obs = ObservationScaler(
+            memory_bank.loc if input_loc is None else torch.as_tensor(input_loc).to(memory_bank.loc),
+            memory_bank.scale if input_scale is None else torch.as_tensor(input_scale).to(memory_bank.scale),
+            in_key=in_key, out_key=norm_key, clip=input_clip,
+        )
+        if scaler_obs.loc.shape != (obs_dim,) or scaler_obs.scale.shape != (obs_dim,):
+            raise ValueError(
+                f"MCNNActor: input_loc/input_scale have shapes {tuple(scaler_obs.loc.shape)}/"
+                f"{tuple(scaler_obs.scale.shape)}, expected ({obs_dim},)."
+            )
         net = _wrap_backbone(backbone, obs_dim, action_dim, num_cells, norm_key, raw_key)
         blend = MCNNBlend(
             scaler, lamda=lamda, lipschitz=lipschitz, squash=squash, raw_key=net.out_keys[0],
-            memory_key=memory_key, out_key=out_key,
+            memory_key=memory_key, out_key=out_key, k=k, temperature=kernel_temperature,
         )
         super().__init__(lookup, scaler_obs, net, blend)
         dtype = memory_bank.observations.dtype
@@ -502,12 +682,16 @@ class MCNNActor(TensorDictSequential):
                 raise KeyError("MCNNActor.from_state_dict: no default-MLP weights under 'module.2.module.'; pass the backbone.")
             num_cells = [w.shape[0] for _, w in layers[:-1]]
         extra = state_dict.get("module.3._extra_state") or {}
+        extra = extra if isinstance(extra, dict) else {}
+        clip = state_dict.get("module.1.clip")
         actor = cls(
             bank, backbone, action_low=state_dict["module.3.action_scaler.low"],
             action_high=state_dict["module.3.action_scaler.high"],
             lamda=float(state_dict.get("module.3.lamda", 10.0)),
             lipschitz=float(state_dict.get("module.3.lipschitz", 1.0)),
-            squash=extra.get("squash", "hard") if isinstance(extra, dict) else "hard",
+            squash=extra.get("squash", "hard"), k=int(extra.get("k", 1)),
+            kernel_temperature=float(extra.get("temperature", 1.0)),
+            input_clip=None if clip is None or not torch.isfinite(clip) else float(clip),
             num_cells=num_cells if num_cells is not None else (256, 256),
             in_key=in_key, out_key=out_key, memory_key=memory_key,
         )
@@ -568,12 +752,13 @@ class MLPBCActor(TensorDictSequential):
     """The MLP-BC baseline: the same z-scored MLP with a tanh head, and no memories.
 
     Args:
-        loc: ``(D,)`` observation mean (e.g. ``bank.loc`` or the dataset's).
-        scale: ``(D,)`` observation scale.
+        loc: ``(D,)`` input mean (see :func:`input_normalization`: zeros for no normalization).
+        scale: ``(D,)`` input scale (ones for no normalization).
         action_dim: ``A``.
         backbone: optional module replacing the default 256-256 ReLU MLP.
         action_spec / action_low / action_high: action bounds (default ``[-1, 1]``).
         head: ``"tanh"`` (default) or ``"hard"`` (clamp).
+        input_clip: optional bound on the normalized input (``"zscore_clip"``).
 
     Examples:
         >>> import torch
@@ -597,12 +782,15 @@ class MLPBCActor(TensorDictSequential):
         num_cells: Sequence[int] = (256, 256),
         in_key: NestedKey = "observation",
         out_key: NestedKey = "action",
+        input_clip: float | None = None,
     ):
         scaler = ActionScaler.from_spec(action_spec) if action_spec is not None else ActionScaler(
             action_low, action_high, action_dim=action_dim
         )
         norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
-        scaler_obs = ObservationScaler(torch.as_tensor(loc), torch.as_tensor(scale), in_key=in_key, out_key=norm_key)
+        scaler_obs = ObservationScaler(
+            torch.as_tensor(loc), torch.as_tensor(scale), in_key=in_key, out_key=norm_key, clip=input_clip
+        )
         net = _wrap_backbone(backbone, scaler_obs.loc.shape[-1], action_dim, num_cells, norm_key, raw_key)
         head_module = _SquashHead(scaler, head, net.out_keys[0], out_key)
         super().__init__(scaler_obs, net, head_module)

@@ -31,7 +31,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, ReplayBuffer, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_mcnn.actor import MEMORY_KEYS, MemoryLookup, memory_key_path
+from torchrl_mcnn.actor import MemoryLookup, check_k, memory_out_keys
 from torchrl_mcnn.builders import build_memories
 from torchrl_mcnn.memory_bank import DistanceSpace, MemoryBank
 
@@ -75,6 +75,8 @@ class MemoryTransform(Transform):
         in_keys: the observation key (one).
         memory_key: prefix of the written keys.
         distance_space: for a new bank, where the nearest memory is picked.
+        k: nearest memories written (``k > 1`` adds ``(memory_key, "neighbors", ...)``, what an
+            actor built with the same ``k`` reads).
     """
 
     def __init__(
@@ -83,17 +85,19 @@ class MemoryTransform(Transform):
         in_keys: list[NestedKey] | None = None,
         memory_key: NestedKey = "memory",
         distance_space: DistanceSpace = "normalized",
+        k: int = 1,
     ):
         in_keys = ["observation"] if in_keys is None else list(in_keys)
         if len(in_keys) != 1:
             raise ValueError(f"MemoryTransform takes exactly one observation key, got {in_keys}.")
-        out_keys = [memory_key_path(memory_key, k) for k in MEMORY_KEYS]
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        k = check_k(k)
+        super().__init__(in_keys=in_keys, out_keys=memory_out_keys(memory_key, k))
         if memory_bank is None:
             memory_bank = MemoryBank(distance_space=distance_space)
         self.memory_bank = memory_bank
         self.memory_key = memory_key
-        self._lookup = MemoryLookup(memory_bank, in_key=in_keys[0], memory_key=memory_key)
+        self.k = k
+        self._lookup = MemoryLookup(memory_bank, in_key=in_keys[0], memory_key=memory_key, k=k)
 
     @property
     def initialized(self) -> bool:
@@ -172,12 +176,16 @@ class MemoryTransform(Transform):
         batch = obs_spec.shape[:-1]
         device = obs_spec.device
         dtype = self.memory_bank.observations.dtype
-        index_key, distance_key, action_key = self.out_keys
+        index_key, distance_key, action_key = self.out_keys[:3]
+        a = self.memory_bank.action_dim
         observation_spec[index_key] = Unbounded(shape=batch, dtype=torch.long, device=device)
         observation_spec[distance_key] = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
-        observation_spec[action_key] = Unbounded(
-            shape=(*batch, self.memory_bank.action_dim), dtype=dtype, device=device
-        )
+        observation_spec[action_key] = Unbounded(shape=(*batch, a), dtype=dtype, device=device)
+        if self.k > 1:
+            n_index, n_distance, n_action = self.out_keys[3:]
+            observation_spec[n_index] = Unbounded(shape=(*batch, self.k), dtype=torch.long, device=device)
+            observation_spec[n_distance] = Unbounded(shape=(*batch, self.k), dtype=dtype, device=device)
+            observation_spec[n_action] = Unbounded(shape=(*batch, self.k, a), dtype=dtype, device=device)
         return observation_spec
 
     def __repr__(self) -> str:
