@@ -156,3 +156,40 @@ def test_network_input_is_separate_from_the_search_space(data):
     assert torch.equal(out["memory", "index"], ref["memory", "index"])
     restored = MCNNActor.from_state_dict(actor.state_dict())
     torch.testing.assert_close(restored(TensorDict({"observation": q}, [len(q)]))["action"], out["action"])
+
+
+# ----------------------------------------------------------------------------- selection from the data alone
+def test_leave_episodes_out_and_errors(door_demos):
+    from torchrl_mcnn.selection import leave_episodes_out
+
+    episodes = torch.cat([torch.full((len(d["actions"]),), i) for i, d in enumerate(door_demos[:5])])
+    folds = leave_episodes_out(episodes, num_folds=3, seed=1)
+    held_sets = [set(episodes[h].tolist()) for _, h in folds]
+    assert sorted(i for s in held_sets for i in s) == [0, 1, 2, 3, 4]  # each episode held out exactly once
+    for train, held in folds:
+        assert not (set(episodes[train].tolist()) & set(episodes[held].tolist()))  # no episode on both sides
+    with pytest.raises(ValueError, match="holding episodes out needs at least 2"):
+        leave_episodes_out(torch.zeros(10, dtype=torch.long))
+    with pytest.raises(ValueError, match="num_folds must be >= 2"):
+        leave_episodes_out(episodes, num_folds=1)
+
+
+def test_variant_action_errors_match_the_actor(data):
+    """The vectorised held-out errors equal those of the actor built for each candidate."""
+    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.selection import choose_candidate, variant_action_errors
+
+    obs, act, q = data
+    torch.manual_seed(0)
+    base = MCNNActor(MemoryBank.from_tensors(obs, act), squash="tanh")
+    held_act = act[:200] * 0.5
+    errors = variant_action_errors(base, obs[200:], act[200:], q, held_act, ks=(1, 4), lambdas=(0.0, 1.0, 1e9))
+    for (k, lam), err in errors.items():
+        bank = MemoryBank.from_tensors(obs[200:], act[200:], loc=base.memory_bank.loc, scale=base.memory_bank.scale,
+                                       eps=0.0)
+        cand = MCNNActor(bank, k=k, lamda=lam, squash="tanh")
+        cand.backbone.load_state_dict(base.backbone.state_dict())
+        pred = cand(TensorDict({"observation": q}, [len(q)]))["action"]
+        assert err == pytest.approx(float((pred - held_act).pow(2).mean()), rel=1e-4, abs=1e-7)
+    assert choose_candidate(errors, higher_is_better=False) == min(errors, key=errors.get)
+    assert choose_candidate({"a": 1.0, "b": 1.0}, higher_is_better=True) == "a"

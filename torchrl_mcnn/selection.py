@@ -1,0 +1,129 @@
+"""Model selection from the demonstrations alone: leave-episodes-out folds and held-out action error.
+
+Offline imitation learning often has no simulator to validate in. This module chooses the MCNN
+variant's ``k`` and ``lambda`` (and, with the recipe, the stopping step) from held-out
+*episodes* of the dataset: the network is trained on the other episodes, the memories are the
+other episodes' points, and a candidate is scored by its mean squared action error, in
+normalized action units, on the held-out episodes' states. Whole episodes are held out, never
+single steps: the states of one episode are strongly correlated, so a held-out step next to a
+training step would flatter the memories (its neighbour is one step away).
+
+Why action error: a held-out episode's states are states the policy has not been trained on,
+like the states it meets at rollout time, and its actions are the expert's there. It cannot see
+compounding errors (the rollout's own distribution shift), which is why rollout validation is
+kept as the other option; ``docs/results.md`` compares the two.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_mcnn.selection import leave_episodes_out
+    >>> episodes = torch.tensor([0, 0, 1, 1, 1, 2, 2, 3])
+    >>> folds = leave_episodes_out(episodes, num_folds=2, seed=0)
+    >>> [sorted(set(episodes[held].tolist())) for _, held in folds]
+    [[1, 3], [0, 2]]
+    >>> all(bool((train ^ held).all()) for train, held in folds)
+    True
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_mcnn.actor import MCNNActor, knn_memory_term
+from torchrl_mcnn.functional import squash
+from torchrl_mcnn.memory_bank import MemoryBank
+
+__all__ = ["leave_episodes_out", "variant_action_errors", "choose_candidate", "SELECTION_MODES"]
+
+logger = logging.getLogger(__name__)
+
+#: How the recipe chooses lambda, k and the stopping step.
+SELECTION_MODES = ("rollout", "holdout")
+
+
+def leave_episodes_out(
+    episodes: torch.Tensor, num_folds: int = 3, seed: int = 0
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``num_folds`` splits of the rows into (train, held-out) masks; each episode is held out exactly once.
+
+    Args:
+        episodes: ``(N,)`` the episode id of each row.
+        num_folds: number of folds (clipped to the number of episodes).
+        seed: the shuffle of episodes into folds.
+
+    Raises:
+        ValueError: with fewer than 2 episodes (nothing can be held out) or ``num_folds < 2``.
+    """
+    ids = torch.unique(episodes)
+    if ids.numel() < 2:
+        raise ValueError(
+            f"leave_episodes_out: the data hold {ids.numel()} episode(s); holding episodes out needs at least 2. "
+            "Use rollout selection (select=rollout) or more demonstrations."
+        )
+    if num_folds < 2:
+        raise ValueError(f"leave_episodes_out: num_folds must be >= 2, got {num_folds}.")
+    num_folds = min(int(num_folds), ids.numel())
+    order = ids[torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))]
+    folds = []
+    for f in range(num_folds):
+        held_ids = order[f::num_folds]
+        held = torch.isin(episodes, held_ids)
+        folds.append((~held, held))
+    return folds
+
+
+def variant_action_errors(
+    actor: MCNNActor,
+    memory_observations: torch.Tensor,
+    memory_actions: torch.Tensor,
+    observations: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    ks: Sequence[int] = (1, 10),
+    lambdas: Sequence[float] = (0.0, 0.3, 1.0, 3.0, 10.0, 1e9),
+) -> dict[tuple[int, float], float]:
+    """Held-out action error of every ``(k, lambda)`` variant built around ``actor``'s network.
+
+    The memories are ``memory_observations``/``memory_actions`` (the training episodes' points),
+    z-scored as ``actor.memory_bank`` is. One ``max(ks)``-nearest search and one network pass serve
+    every candidate: the blend is recomputed from them, exactly as :class:`MCNNBlend` would.
+
+    Returns:
+        ``{(k, lambda): mean squared error in normalized action units}``.
+
+    Raises:
+        ValueError: if ``max(ks)`` exceeds the number of memories.
+    """
+    if max(ks) > memory_observations.shape[0]:
+        raise ValueError(f"variant_action_errors: k={max(ks)} but only {memory_observations.shape[0]} memories.")
+    bank = MemoryBank.from_tensors(
+        memory_observations, memory_actions, loc=actor.memory_bank.loc, scale=actor.memory_bank.scale, eps=0.0
+    )
+    blend = actor.blend
+    scaler = blend.action_scaler
+    with torch.no_grad():
+        idx, dist = bank.knn(observations, max(ks))
+        neighbours = scaler.normalize(bank.actions[idx])
+        td = TensorDict({"observation": observations}, [observations.shape[0]])
+        raw = actor.backbone(actor.observation_scaler(td)).get(blend.in_keys[2])
+        network = float(blend.lipschitz) * squash(raw, blend.squash)
+        target = scaler.normalize(actions)
+        errors = {}
+        for k, lam in itertools.product(ks, lambdas):
+            a_m, w = knn_memory_term(neighbours[:, :k], dist[:, :k], float(lam), blend.temperature)
+            pred = a_m * w + (1 - w) * network
+            errors[(int(k), float(lam))] = float((pred - target).pow(2).mean())
+    return errors
+
+
+def choose_candidate(scores: dict, *, higher_is_better: bool) -> tuple:
+    """The best candidate; ties go to the earliest (callers list the simpler candidates first)."""
+    if not scores:
+        raise ValueError("choose_candidate: no candidates.")
+    keys = list(scores)
+    sign = 1.0 if higher_is_better else -1.0
+    return max(keys, key=lambda c: (sign * scores[c], -keys.index(c)))
