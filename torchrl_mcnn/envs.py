@@ -16,6 +16,12 @@
   shape ``(1,)`` (:data:`SUCCESS_KEY`). gymnasium-robotics' Adroit envs report D4RL's
   ``goal_achieved`` under the info key ``"success"``; PointMaze reports whether the ball is within
   0.45 of the goal under the same key.
+* for Franka Kitchen (any ``FrankaKitchen-v1`` env), :class:`SubtaskInfoReader` instead: the number of
+  distinct sub-tasks completed so far in the episode (``len(info["episode_task_completions"])``) as an
+  int64 ``"subtasks_completed"`` entry (:data:`SUBTASKS_KEY`), and ``"success"`` set once all of the
+  env's ``tasks_to_complete`` are done. Its dict observation (``achieved_goal`` and ``desired_goal``,
+  each a dict over the sub-tasks, and the 59-d ``observation``) is flattened like PointMaze's, in the
+  order Minari's stored dicts are flattened by the dataset loader.
 
 Examples:
     >>> from torchrl.envs.utils import check_env_specs
@@ -49,7 +55,9 @@ __all__ = [
     "make_env",
     "FlattenObservation",
     "SuccessInfoReader",
+    "SubtaskInfoReader",
     "SUCCESS_KEY",
+    "SUBTASKS_KEY",
     "resolve_task",
     "use_headless_gl",
 ]
@@ -58,6 +66,8 @@ logger = logging.getLogger(__name__)
 
 #: The key under which the per-step success flag is written (``("next", SUCCESS_KEY)`` in rollouts).
 SUCCESS_KEY = "success"
+#: The key under which Franka Kitchen's count of completed sub-tasks is written (``("next", SUBTASKS_KEY)``).
+SUBTASKS_KEY = "subtasks_completed"
 
 
 def use_headless_gl(backend: str = "egl") -> str:
@@ -268,6 +278,67 @@ class SuccessInfoReader(BaseInfoDictReader):
         return self._info_spec
 
 
+class SubtaskInfoReader(BaseInfoDictReader):
+    """Reads Franka Kitchen's sub-task progress from the ``info`` dict.
+
+    gymnasium-robotics' ``FrankaKitchen-v1`` reports ``info["episode_task_completions"]`` (the
+    sub-tasks completed so far this episode) and ``info["tasks_to_complete"]`` (those left, or all of
+    them when ``remove_task_when_completed=False``). This reader writes:
+
+    * ``"subtasks_completed"`` (:data:`SUBTASKS_KEY`): int64, shape ``(1,)``, the number of distinct
+      sub-tasks completed so far (0 at reset);
+    * ``"success"`` (:data:`SUCCESS_KEY`): bool, shape ``(1,)``, true once every sub-task of the episode
+      (the union of both lists) is completed.
+
+    A missing key counts as an empty list, so a reset ``info`` without them reads 0 and ``False``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> reader = SubtaskInfoReader()
+        >>> td = reader({"episode_task_completions": ["microwave"], "tasks_to_complete": ["kettle"]}, TensorDict())
+        >>> td["subtasks_completed"], td["success"]
+        (tensor([1]), tensor([False]))
+        >>> td = reader({"episode_task_completions": ["microwave", "kettle"], "tasks_to_complete": []}, TensorDict())
+        >>> td["subtasks_completed"], td["success"]
+        (tensor([2]), tensor([True]))
+    """
+
+    def __init__(self):
+        self._info_spec = Composite(
+            {
+                SUBTASKS_KEY: Unbounded(shape=(1,), dtype=torch.int64),
+                SUCCESS_KEY: Categorical(n=2, shape=(1,), dtype=torch.bool),
+            },
+            shape=(),
+        )
+
+    def __call__(self, info_dict: dict, tensordict: TensorDictBase) -> TensorDictBase:
+        info = info_dict if isinstance(info_dict, dict) else {}
+        done = set(info.get("episode_task_completions", ()) or ())
+        remaining = set(info.get("tasks_to_complete", ()) or ())
+        total = len(done | remaining)
+        device = tensordict.device
+        tensordict.set(SUBTASKS_KEY, torch.tensor([len(done)], dtype=torch.int64, device=device))
+        tensordict.set(SUCCESS_KEY, torch.tensor([0 < total == len(done)], dtype=torch.bool, device=device))
+        return tensordict
+
+    def reset(self) -> None:
+        """Stateless: nothing to reset."""
+
+    @property
+    def info_spec(self) -> Composite:
+        return self._info_spec
+
+
+def _is_kitchen(gym_env) -> bool:
+    """Whether ``gym_env`` wraps gymnasium-robotics' Franka Kitchen env (whatever the TaskSpec says)."""
+    try:
+        from gymnasium_robotics.envs.franka_kitchen import KitchenEnv
+    except ImportError:  # pragma: no cover - gymnasium-robotics is a dependency
+        return False
+    return isinstance(getattr(gym_env, "unwrapped", None), KitchenEnv)
+
+
 def make_env(
     task: str | TaskSpec,
     *,
@@ -292,7 +363,8 @@ def make_env(
 
     Returns:
         A :class:`~torchrl.envs.TransformedEnv` whose ``"observation"`` is a float32 vector, with
-        ``("next", "success")`` and ``"step_count"`` entries, truncated at the task's horizon.
+        ``("next", "success")`` and ``"step_count"`` entries (Franka Kitchen: also
+        ``("next", "subtasks_completed")``), truncated at the task's horizon.
 
     Raises:
         ValueError: for an unknown task name (the message lists the known tasks).
@@ -302,6 +374,11 @@ def make_env(
         >>> td = env.rollout(1000)  # stops at D4RL's pen horizon
         >>> td.shape, td["observation"].dtype
         (torch.Size([100]), torch.float32)
+        >>> kitchen = make_env("kitchen-complete", seed=0)  # 4 sub-tasks: 11 + 11 goal numbers + 59
+        >>> kitchen.observation_spec["observation"].shape
+        torch.Size([81])
+        >>> kitchen.rollout(3)["next", "subtasks_completed"].reshape(-1).tolist()
+        [0, 0, 0]
     """
     spec = resolve_task(task)
     kwargs = dict(spec.env_kwargs)
@@ -321,7 +398,7 @@ def make_env(
         **kwargs,
     )
     raw_obs_spec = base.observation_spec.clone()
-    base.set_info_dict_reader(SuccessInfoReader())
+    base.set_info_dict_reader(SubtaskInfoReader() if _is_kitchen(base._env) else SuccessInfoReader())
 
     transforms: list[Transform] = []
     obs_keys = [k for k in raw_obs_spec.keys() if k != "pixels"]

@@ -7,11 +7,20 @@ same initial states and goals, so their scores can be compared episode by episod
 
 Success follows the original benchmarks:
 
-* Adroit (hand_dapg / D4RL ``evaluate_success``): an episode succeeds when the goal flag
-  (``goal_achieved`` in D4RL, ``info["success"]`` in gymnasium-robotics) is set on **more than**
-  ``task.success_steps`` steps (door, hammer, relocate: > 25; pen: > 20).
+* Adroit: an episode succeeds when the goal flag (``goal_achieved`` in D4RL, ``info["success"]`` in
+  gymnasium-robotics) is set on **at least** ``task.success_steps`` steps (door, hammer, relocate: 25;
+  pen: 20). hand_dapg's ``evaluate_success`` uses a strict ``>`` (26 and 21 steps); this project
+  counts the threshold step itself, one step more lenient.
+* Franka Kitchen: the score is the number of sub-tasks completed in the episode (0-4 for the
+  D4RL datasets; :attr:`EvalResult.subtasks_completed`, read from the env's
+  ``info["episode_task_completions"]``), and an episode succeeds when all of them are completed.
+  D4RL's kitchen return is the same count, so the normalized score is ``25 x`` it.
 * PointMaze: an episode succeeds when the ball reached the goal at any step (``info["success"]``;
   the envs use ``continuing_task=True, reset_target=False``, so the goal stays put).
+
+:attr:`EvalResult.score` is each family's headline figure: the mean number of completed sub-tasks
+for Franka Kitchen, the mean D4RL normalized score where reference scores exist, else the mean
+return.
 
 Examples:
     >>> import torch
@@ -42,7 +51,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mcnn.data.loading import check_device
-from torchrl_mcnn.envs import SUCCESS_KEY, make_env, resolve_task
+from torchrl_mcnn.envs import SUBTASKS_KEY, SUCCESS_KEY, make_env, resolve_task
 from torchrl_mcnn.tasks import TaskSpec, normalized_score
 
 __all__ = [
@@ -77,6 +86,8 @@ class EvalResult:
         normalized: D4RL normalized score x100 per episode, or ``None`` without reference scores.
         seconds: wall-clock time of the evaluation.
         rollouts: the rollout TensorDicts (``return_rollouts=True``), else ``None``.
+        subtasks_completed: for envs that report sub-tasks (Franka Kitchen), the number of distinct
+            sub-tasks completed in each episode; else ``None``.
     """
 
     task: str
@@ -88,6 +99,7 @@ class EvalResult:
     normalized: list[float] | None = None
     seconds: float = 0.0
     rollouts: list[TensorDictBase] | None = field(default=None, repr=False, compare=False)
+    subtasks_completed: list[int] | None = None
 
     @property
     def episodes(self) -> int:
@@ -119,6 +131,35 @@ class EvalResult:
         """Standard deviation (``ddof=0``) of the per-episode normalized scores, or ``None``."""
         return None if self.normalized is None else float(np.std(self.normalized))
 
+    @property
+    def mean_subtasks_completed(self) -> float | None:
+        """Mean number of completed sub-tasks per episode (Franka Kitchen), or ``None``."""
+        return None if self.subtasks_completed is None else float(np.mean(self.subtasks_completed))
+
+    @property
+    def score_name(self) -> Literal["subtasks_completed", "normalized", "return"]:
+        """What :attr:`score` is: ``"subtasks_completed"``, ``"normalized"`` or ``"return"``."""
+        if self.subtasks_completed is not None:
+            return "subtasks_completed"
+        return "return" if self.normalized is None else "normalized"
+
+    @property
+    def score(self) -> float:
+        """The headline figure: mean completed sub-tasks (Franka Kitchen), else the mean normalized
+        score, else the mean return (see :attr:`score_name`).
+
+        Examples:
+            >>> EvalResult("kitchen-complete", [0, 1], [2.0, 4.0], [280, 120], [0, 1], [False, True],
+            ...            subtasks_completed=[2, 4]).score
+            3.0
+            >>> EvalResult("door-human", [0], [1.0], [200], [0], [False], [12.5]).score
+            12.5
+        """
+        name = self.score_name
+        if name == "subtasks_completed":
+            return float(self.mean_subtasks_completed)
+        return float(self.normalized_mean) if name == "normalized" else self.mean_return
+
     def as_dict(self) -> dict[str, Any]:
         """The summaries and per-episode lists as plain Python values (no rollouts), for logging.
 
@@ -136,12 +177,16 @@ class EvalResult:
             "normalized_mean": self.normalized_mean,
             "normalized_std": self.normalized_std,
             "success_rate": self.success_rate,
+            "score": self.score,
+            "score_name": self.score_name,
+            "mean_subtasks_completed": self.mean_subtasks_completed,
             "seeds": list(self.seeds),
             "returns": list(self.returns),
             "normalized": None if self.normalized is None else list(self.normalized),
             "lengths": list(self.lengths),
             "success_steps": list(self.success_steps),
             "successes": list(self.successes),
+            "subtasks_completed": None if self.subtasks_completed is None else list(self.subtasks_completed),
             "seconds": self.seconds,
         }
 
@@ -165,14 +210,16 @@ def episode_success(
         (True, 25)
         >>> episode_success("pointmaze-umaze", [False, True, False])
         (True, 1)
+        >>> episode_success("kitchen-complete", [False] * 99 + [True])  # all sub-tasks done at the last step
+        (True, 1)
     """
     spec = resolve_task(task)
     n = int(torch.as_tensor(np.asarray(flags, dtype=bool)).sum().item())
     if spec.family == "adroit":
         if spec.success_steps is None:
             raise ValueError(f"Adroit task {spec.name!r} has no success_steps in its TaskSpec.")
-        # The issue's rule: goal achieved on >= success_steps steps (hand_dapg's own scripts use
-        # a strict >, one step stricter).
+        # The project's rule: goal achieved on >= success_steps steps (hand_dapg's evaluate_success
+        # uses a strict >, one step stricter).
         return n >= spec.success_steps, n
     return n > 0, n
 
@@ -399,7 +446,10 @@ def evaluate(
             episode and lets the env clip it, as gymnasium's envs do; ``"ignore"`` lets it pass.
 
     Returns:
-        An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available.
+        An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available;
+        ``subtasks_completed`` is filled for envs that report sub-tasks (Franka Kitchen: the
+        ``("next", "subtasks_completed")`` entry of :func:`~torchrl_mcnn.envs.make_env`, its last
+        value per episode), and :attr:`EvalResult.score` is then their mean.
 
     Raises:
         ValueError: for an unknown task, ``episodes < 1``, an unavailable ``device``, or a wrongly
@@ -440,6 +490,7 @@ def evaluate(
     lengths: list[int] = []
     counts: list[int] = []
     successes: list[bool] = []
+    subtasks: list[int] = []
     rollouts: list[TensorDictBase] = []
     start = time.perf_counter()
     previous_threads = torch.get_num_threads()
@@ -464,6 +515,9 @@ def evaluate(
                 )
                 ret = float(rollout.get(("next", "reward")).double().sum().item())
                 ok, n = episode_success(spec, rollout.get(("next", SUCCESS_KEY)))
+                done_subtasks = rollout.get(("next", SUBTASKS_KEY), None)
+                if done_subtasks is not None:
+                    subtasks.append(int(done_subtasks.reshape(rollout.shape[0], -1)[-1, 0].item()))
                 returns.append(ret)
                 lengths.append(int(rollout.shape[0]))
                 counts.append(n)
@@ -500,8 +554,11 @@ def evaluate(
         normalized=normalized,
         seconds=time.perf_counter() - start,
         rollouts=rollouts if return_rollouts else None,
+        subtasks_completed=subtasks if len(subtasks) == len(returns) else None,
     )
     norm = "n/a" if result.normalized_mean is None else f"{result.normalized_mean:.1f}"
+    if result.subtasks_completed is not None:
+        norm += f", sub-tasks completed {result.mean_subtasks_completed:.2f}"
     logger.info(
         "%s: return %.2f +- %.2f, normalized %s, success %.0f%% over %d episodes (seeds %d..%d) in %.1fs",
         spec.name,

@@ -3,8 +3,20 @@
 This module is a leaf: it imports nothing from the rest of the package, so the data,
 evaluation and recipe layers can all share one source of truth.
 
-The Adroit reference scores are D4RL's (see ``../shared/data/hand_dapg/README.md``). The
-normalized score is ``100 * (R - ref_min) / (ref_max - ref_min)``.
+The reference scores are D4RL's ``REF_MIN_SCORE`` / ``REF_MAX_SCORE`` (``d4rl/infos.py``; the Adroit
+``*-v1`` datasets reuse the ``<task>-human-v0`` references, the same numbers as
+``../shared/data/hand_dapg/README.md``). The normalized score is
+``100 * (R - ref_min) / (ref_max - ref_min)``.
+
+Three task families come from the paper (CARLA, its fourth, needs the CARLA simulator and is not
+reproduced):
+
+* **Adroit** (``door``, ``pen``, ``hammer``, ``relocate``): D4RL horizons (pen 100, the others 200)
+  and hand_dapg's success rule, counted on ``success_steps`` steps with the goal achieved.
+* **Franka Kitchen** (``kitchen-complete``, ``kitchen-partial``, ``kitchen-mixed``): Minari's
+  ``D4RL/kitchen/*-v2`` datasets, evaluated in ``FrankaKitchen-v1`` with the dataset's four
+  sub-tasks (:data:`KITCHEN_SUBTASKS`); the score is the number of sub-tasks completed (0-4).
+* **PointMaze**: the project's own datasets (D4RL's maze2d recipe).
 
 Examples:
     >>> from torchrl_mcnn.tasks import get_task, normalized_score
@@ -13,6 +25,11 @@ Examples:
     ('AdroitHandDoor-v1', 200)
     >>> round(normalized_score("door-human", 2880.5693087298737), 6)
     100.0
+    >>> kitchen = get_task("kitchen-mixed")
+    >>> kitchen.env_id, kitchen.horizon, kitchen.env_kwargs["tasks_to_complete"]
+    ('FrankaKitchen-v1', 280, ['microwave', 'kettle', 'bottom burner', 'light switch'])
+    >>> normalized_score(kitchen, 3.0)  # three of the four sub-tasks
+    75.0
 """
 
 from __future__ import annotations
@@ -27,6 +44,8 @@ __all__ = [
     "TASKS",
     "POINTMAZE_EVAL_MAPS",
     "ADROIT_REF_SCORES",
+    "KITCHEN_REF_SCORES",
+    "KITCHEN_SUBTASKS",
     "get_task",
     "normalized_score",
     "shared_data_dir",
@@ -43,6 +62,19 @@ ADROIT_REF_SCORES: dict[str, tuple[float, float]] = {
     "relocate": (-6.425911, 4233.877797728884),
 }
 
+#: D4RL reference returns for Franka Kitchen (``kitchen-*-v0`` in ``d4rl/infos.py``): the return is the
+#: number of sub-tasks completed, so 0 and 4 (all four sub-tasks done).
+KITCHEN_REF_SCORES: tuple[float, float] = (0.0, 4.0)
+
+#: The ``tasks_to_complete`` of Minari's ``D4RL/kitchen/<name>-v2`` datasets (D4RL's kitchen envs:
+#: ``KitchenMicrowaveKettleLightSliderV0`` for complete and partial,
+#: ``KitchenMicrowaveKettleBottomBurnerLightV0`` for mixed).
+KITCHEN_SUBTASKS: dict[str, tuple[str, ...]] = {
+    "complete": ("microwave", "kettle", "light switch", "slide cabinet"),
+    "partial": ("microwave", "kettle", "light switch", "slide cabinet"),
+    "mixed": ("microwave", "kettle", "bottom burner", "light switch"),
+}
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -52,18 +84,19 @@ class TaskSpec:
         name: the project's task name, e.g. ``"door-human"``.
         env_id: the gymnasium id used for evaluation.
         horizon: the episode length D4RL's reference scores assume.
-        family: ``"adroit"`` or ``"pointmaze"``.
+        family: ``"adroit"``, ``"kitchen"`` or ``"pointmaze"``.
         dataset_id: the local Minari dataset id the project builds for this task.
         ref_min_score: return of a random policy (None where it is measured at build time).
         ref_max_score: return of the expert (None where it is measured at build time).
         success_steps: for Adroit, the number of steps with ``goal_achieved`` that count as a success.
-        env_kwargs: extra keyword arguments for ``gymnasium.make`` at evaluation.
+        env_kwargs: extra keyword arguments for ``gymnasium.make`` at evaluation (Franka Kitchen:
+            ``tasks_to_complete``, which also fixes the keys of its dict observation).
     """
 
     name: str
     env_id: str
     horizon: int
-    family: Literal["adroit", "pointmaze"]
+    family: Literal["adroit", "kitchen", "pointmaze"]
     dataset_id: str
     ref_min_score: float | None = None
     ref_max_score: float | None = None
@@ -120,6 +153,20 @@ POINTMAZE_EVAL_MAPS: dict[str, list[list[int | str]]] = {
 }
 
 
+def _kitchen(name: Literal["complete", "partial", "mixed"]) -> TaskSpec:
+    lo, hi = KITCHEN_REF_SCORES
+    return TaskSpec(
+        name=f"kitchen-{name}",
+        env_id="FrankaKitchen-v1",
+        horizon=280,  # D4RL's kitchen envs and gymnasium-robotics' FrankaKitchen-v1 default
+        family="kitchen",
+        dataset_id=f"D4RL/kitchen/{name}-v2",  # Minari's; download=True when online
+        ref_min_score=lo,
+        ref_max_score=hi,
+        env_kwargs={"tasks_to_complete": list(KITCHEN_SUBTASKS[name])},
+    )
+
+
 def _maze(size: Literal["umaze", "medium", "large"], horizon: int) -> TaskSpec:
     env = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}[size]
     return TaskSpec(
@@ -139,10 +186,17 @@ TASKS: dict[str, TaskSpec] = {
         _adroit("door-human", "AdroitHandDoor-v1", 200, 25),
         _adroit("door-expert", "AdroitHandDoor-v1", 200, 25),
         _adroit("pen-expert", "AdroitHandPen-v1", 100, 20),
+        # built locally from a DAPG policy file the user provides (hand_dapg ships door and pen only)
+        _adroit("hammer-expert", "AdroitHandHammer-v1", 200, 25),
+        _adroit("relocate-expert", "AdroitHandRelocate-v1", 200, 25),
         # no local builder for these: Minari's D4RL datasets (download=True when online)
         _adroit("pen-human", "AdroitHandPen-v1", 100, 20, "D4RL/pen/human-v2"),
         _adroit("hammer-human", "AdroitHandHammer-v1", 200, 25, "D4RL/hammer/human-v2"),
         _adroit("relocate-human", "AdroitHandRelocate-v1", 200, 25, "D4RL/relocate/human-v2"),
+        # Franka Kitchen: Minari's D4RL datasets (download=True when online)
+        _kitchen("complete"),
+        _kitchen("partial"),
+        _kitchen("mixed"),
         # D4RL maze2d / Minari pointmaze horizons.
         _maze("umaze", 300),
         _maze("medium", 600),
