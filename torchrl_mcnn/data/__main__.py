@@ -5,6 +5,7 @@ Usage::
     python -m torchrl_mcnn.data list
     python -m torchrl_mcnn.data build pointmaze-umaze [--steps N] [--seed S] [--force]
     python -m torchrl_mcnn.data build pen-expert [--episodes E] [--seed S] [--force]
+    python -m torchrl_mcnn.data build hammer-expert --policy-path P [--episodes E]
 
 Datasets are written under ``MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``). A
 ``--dataset-id`` is checked before anything is collected, written or deleted: it must have
@@ -45,6 +46,12 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--dataset-id", default=None, help="write under this Minari id instead of the default")
     build.add_argument("--shared-data", default=None, help="Adroit: the hand_dapg folder")
     build.add_argument(
+        "--policy-path",
+        default=None,
+        help="expert datasets: the DAPG policy file (default <shared-data>/policies/<task>-v0.pickle; "
+        "needed for hammer-expert and relocate-expert)",
+    )
+    build.add_argument(
         "--force", action="store_true", help="delete an existing dataset with the same id first"
     )
     build.add_argument("--no-progress", action="store_true")
@@ -78,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         validate_dataset_id(args.dataset_id)  # fail now, before the builder collects anything
         kwargs["dataset_id"] = args.dataset_id
     if args.name.startswith("pointmaze-"):
-        if args.episodes is not None or args.shared_data is not None:
-            raise SystemExit("--episodes/--shared-data do not apply to PointMaze datasets (use --steps).")
+        if args.episodes is not None or args.shared_data is not None or args.policy_path is not None:
+            raise SystemExit(
+                "--episodes/--shared-data/--policy-path do not apply to PointMaze datasets (use --steps)."
+            )
         if args.steps is not None:
             kwargs["total_steps"] = args.steps
         if args.eval_episodes is not None:
@@ -95,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
             kwargs["num_episodes"] = args.episodes
         if args.shared_data is not None:
             kwargs["shared_data"] = args.shared_data
+        if args.policy_path is not None:
+            if args.name == "door-human":
+                raise SystemExit("door-human replays the human demos; --policy-path does not apply.")
+            kwargs["policy_path"] = args.policy_path
     kwargs["progress"] = not args.no_progress
     kwargs["force"] = args.force  # the builders delete only after their own checks pass
     start = time.perf_counter()

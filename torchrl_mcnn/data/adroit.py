@@ -10,19 +10,25 @@ datasets, written with :func:`minari.create_dataset_from_buffers`:
   clipped to ``[-1, 1]`` (as D4RL did). The replay fidelity (observation error against the
   stored demo) is measured and written into the dataset's metadata and description.
 * :func:`build_expert_dataset` samples episodes from a DAPG expert policy **with** its Gaussian
-  noise (as D4RL's ``*-expert`` data were sampled) at D4RL's horizon (pen 100, door 200).
+  noise (as D4RL's ``*-expert`` data were sampled) at D4RL's horizon (pen 100; door, hammer and
+  relocate 200), for any Adroit task whose policy file is given (``policy_path``; default
+  ``<shared_data>/policies/<task>-v0.pickle``). The shared hand_dapg folder holds the door and pen
+  policies only; hammer's and relocate's are ``dapg/policies/{hammer,relocate}-v0.pickle`` in the
+  public hand_dapg repository, and must be provided by the user.
 * :func:`evaluate_dapg_policy` rolls a DAPG policy out (mean or sampled actions) and reports
   returns, normalized scores and success rates.
 
 Success follows D4RL/hand_dapg: an episode is a success when the environment's goal flag
 (``info["success"]`` in gymnasium-robotics, ``goal_achieved`` in D4RL) is true for at least
-``TaskSpec.success_steps`` steps (door 25, pen 20).
+``TaskSpec.success_steps`` steps (door, hammer, relocate 25; pen 20; hand_dapg's own
+``evaluate_success`` uses a strict ``>``).
 
 The module is also a command line tool; the figures in ``docs/data.md`` come from it::
 
     python -m torchrl_mcnn.data.adroit evaluate --task door --mode mean --episodes 50
     python -m torchrl_mcnn.data.adroit build door-human
     python -m torchrl_mcnn.data.adroit build pen-expert --episodes 100
+    python -m torchrl_mcnn.data.adroit build hammer-expert --policy-path /path/to/hammer-v0.pickle
 
 Examples:
     >>> import os, tempfile
@@ -66,6 +72,8 @@ __all__ = [
     "make_adroit_env",
     "rollout_episode",
     "episode_success",
+    "expert_policy_path",
+    "EXPERT_TASKS",
     "RolloutEpisode",
 ]
 
@@ -79,7 +87,14 @@ AUTHOR = "torchrl-mcnn"
 REPLAY_SETTLED_FROM = 50
 #: Steps at which the replay's max-abs observation error (mean over demos) is recorded.
 REPLAY_REPORT_STEPS = (0, 1, 10, 30, 50, 100, 200)
-_EXPERT_TASKS = {"pen": "pen-expert", "door": "door-expert"}
+#: Adroit task -> its expert dataset's task name (``TASKS``).
+EXPERT_TASKS: dict[str, str] = {
+    "door": "door-expert",
+    "pen": "pen-expert",
+    "hammer": "hammer-expert",
+    "relocate": "relocate-expert",
+}
+_EXPERT_TASKS = EXPERT_TASKS  # the name used before hammer and relocate were added
 _VERSIONED_PACKAGES = ("minari", "gymnasium", "gymnasium-robotics", "mujoco", "numpy", "torch")
 
 
@@ -233,9 +248,77 @@ def _policy_actor(policy: DAPGPolicy, mode: Literal["mean", "sample"], rng: np.r
 
 
 def _expert_task(task: str) -> TaskSpec:
-    if task not in _EXPERT_TASKS:
-        raise ValueError(f"Unknown DAPG expert task {task!r}; expected one of {sorted(_EXPERT_TASKS)}.")
-    return TASKS[_EXPERT_TASKS[task]]
+    if task not in EXPERT_TASKS:
+        raise ValueError(f"Unknown Adroit expert task {task!r}; expected one of {sorted(EXPERT_TASKS)}.")
+    return TASKS[EXPERT_TASKS[task]]
+
+
+def expert_policy_path(
+    task: str,
+    *,
+    policy_path: str | os.PathLike | None = None,
+    shared_data: str | os.PathLike | None = None,
+) -> Path:
+    """The DAPG policy file for ``task``: ``policy_path`` if given, else ``<shared_data>/policies/<task>-v0.pickle``.
+
+    Args:
+        task: ``"door"``, ``"pen"``, ``"hammer"`` or ``"relocate"``.
+        policy_path: an mjrl policy pickle (the ``policy_path`` setting; CLI ``--policy-path``).
+        shared_data: the hand_dapg folder used when ``policy_path`` is not given (see
+            :func:`torchrl_mcnn.tasks.shared_data_dir`).
+
+    Raises:
+        ValueError: for a task that is not an Adroit task.
+        FileNotFoundError: if the file (or, without ``policy_path``, the shared folder) is missing;
+            the message names the path and the ``policy_path`` / ``--policy-path`` setting.
+
+    Examples:
+        >>> from torchrl_mcnn.data.adroit import expert_policy_path
+        >>> expert_policy_path("door").name  # doctest: +SKIP
+        'door-v0.pickle'
+        >>> expert_policy_path("hammer", policy_path="/no/such/hammer-v0.pickle")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: DAPG expert policy for 'hammer' not found at '/no/such/hammer-v0.pickle' ...
+    """
+    _expert_task(task)
+    where = (
+        f"The shared hand_dapg folder holds the door and pen policies only; {task}'s is "
+        f"dapg/policies/{task}-v0.pickle in the public hand_dapg repository (aravindr93/hand_dapg)."
+    )
+    if policy_path is not None:
+        path = Path(policy_path).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"DAPG expert policy for {task!r} not found at {str(path)!r} (the policy_path setting; CLI "
+                f"--policy-path). Pass the path of an existing mjrl policy pickle. {where}"
+            )
+        return path
+    folder = shared_data_dir(shared_data)
+    path = folder / "policies" / f"{task}-v0.pickle"
+    if not path.is_file():
+        available = sorted(p.stem.removesuffix("-v0") for p in (folder / "policies").glob("*-v0.pickle"))
+        raise FileNotFoundError(
+            f"DAPG expert policy for {task!r} not found at {str(path)!r} (policies in {str(folder)!r}: "
+            f"{available}). Pass the file with policy_path= (CLI: --policy-path P), or point "
+            f"{SHARED_DATA_ENV_VAR} (or the `shared_data` argument) at a hand_dapg folder holding "
+            f"policies/{task}-v0.pickle. {where}"
+        )
+    return path
+
+
+def _load_expert(task: str, policy_file: Path, env: gym.Env) -> DAPGPolicy:
+    """Loads the policy and checks that its input and output sizes fit ``env``."""
+    policy = load_dapg_policy(policy_file)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    if (policy.obs_dim, policy.act_dim) != (obs_dim, act_dim):
+        raise ValueError(
+            f"The DAPG policy {str(policy_file)!r} maps {policy.obs_dim}-d observations to {policy.act_dim}-d "
+            f"actions, but {env.spec.id} ({task}) has {obs_dim}-d observations and {act_dim}-d actions: it is "
+            f"not a {task} policy. Pass {task}'s policy file (policy_path / --policy-path)."
+        )
+    return policy
 
 
 def _summary(episodes: Sequence[RolloutEpisode], spec: TaskSpec) -> dict[str, Any]:
@@ -253,24 +336,27 @@ def _summary(episodes: Sequence[RolloutEpisode], spec: TaskSpec) -> dict[str, An
 
 
 def evaluate_dapg_policy(
-    task: Literal["pen", "door"],
+    task: Literal["door", "pen", "hammer", "relocate"],
     *,
     episodes: int = 20,
     mode: Literal["mean", "sample"] = "mean",
     seed: int = 0,
     horizon: int | None = None,
     shared_data: str | os.PathLike | None = None,
+    policy_path: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Rolls a DAPG expert policy out and reports returns, normalized score and success rate.
 
     Args:
-        task: ``"pen"`` or ``"door"``.
+        task: ``"door"``, ``"pen"``, ``"hammer"`` or ``"relocate"``.
         episodes: number of episodes.
         mode: ``"mean"`` actions or mjrl's Gaussian ``"sample"``.
         seed: episode seeds (and noise streams) derive from it as in :func:`build_expert_dataset`.
-        horizon: steps per episode; default D4RL's (pen 100, door 200).
+        horizon: steps per episode; default D4RL's (pen 100; door, hammer, relocate 200).
         shared_data: the hand_dapg folder (see :func:`torchrl_mcnn.tasks.shared_data_dir`).
+        policy_path: the policy file; default ``<shared_data>/policies/<task>-v0.pickle`` (see
+            :func:`expert_policy_path`).
         progress: show a tqdm bar.
 
     Returns:
@@ -285,8 +371,9 @@ def evaluate_dapg_policy(
     """
     spec = _expert_task(task)
     horizon = int(horizon or spec.horizon)
-    policy = load_dapg_policy(task, shared_data)
+    policy_file = expert_policy_path(task, policy_path=policy_path, shared_data=shared_data)
     env = make_adroit_env(spec.env_id, horizon)
+    policy = _load_expert(task, policy_file, env)
     recorded = []
     for env_seed, rng in tqdm(_episode_seeds(seed, episodes), desc=f"{task} {mode}", disable=not progress):
         recorded.append(rollout_episode(env, _policy_actor(policy, mode, rng), horizon, seed=env_seed))
@@ -555,11 +642,12 @@ def build_door_human_dataset(
 # expert datasets
 # ----------------------------------------------------------------------------------------------
 def build_expert_dataset(
-    task: Literal["pen", "door"],
+    task: Literal["door", "pen", "hammer", "relocate"],
     *,
     num_episodes: int = 100,
     seed: int = 0,
     shared_data: str | os.PathLike | None = None,
+    policy_path: str | os.PathLike | None = None,
     dataset_id: str | None = None,
     progress: bool = True,
     force: bool = False,
@@ -569,30 +657,38 @@ def build_expert_dataset(
     Actions are sampled as mjrl's ``GaussianMLP.get_action`` did (mean plus
     ``exp(log_std) * N(0, 1)``, D4RL's expert data were sampled this way), clipped to
     ``[-1, 1]`` (what the env executes) and recorded. Episodes last D4RL's horizon
-    (``TASKS[...].horizon``: pen 100, door 200) and end truncated. D4RL used 5000 episodes; the
-    count is ``num_episodes`` here.
+    (``TASKS[...].horizon``: pen 100; door, hammer, relocate 200) and end truncated. D4RL used 5000
+    episodes; the count is ``num_episodes`` here.
+
+    Any Adroit task is accepted; its policy file is ``policy_path`` or, by default,
+    ``<shared_data>/policies/<task>-v0.pickle`` (:func:`expert_policy_path`). The shared hand_dapg
+    folder holds door's and pen's; hammer's and relocate's must be provided.
 
     Seeding: ``np.random.SeedSequence(seed).spawn(num_episodes)`` gives each episode an env
     reset seed (stored as the episode's ``seed``) and a noise stream, so episode ``i`` depends
     only on ``(seed, i)`` and the same seed rebuilds the same data on the same software stack.
 
     Args:
-        task: ``"pen"`` or ``"door"``.
+        task: ``"door"``, ``"pen"``, ``"hammer"`` or ``"relocate"``.
         num_episodes: episodes to sample.
         seed: the dataset seed.
         shared_data: the hand_dapg folder; default ``TORCHRL_MCNN_SHARED_DATA`` or ``../shared/data/hand_dapg``.
+        policy_path: the DAPG policy file (CLI ``--policy-path``); default
+            ``<shared_data>/policies/<task>-v0.pickle``.
         dataset_id: Minari id; default ``TASKS["<task>-expert"].dataset_id``.
         progress: show a tqdm bar.
-        force: delete an existing dataset with the same id first (after the policy file is found;
-            only a real dataset folder, with its ``data/metadata.json``, is deleted).
+        force: delete an existing dataset with the same id first (after the policy file is found
+            and fits the env; only a real dataset folder, with its ``data/metadata.json``, is deleted).
 
     Returns:
         The new :class:`minari.MinariDataset`.
 
     Raises:
-        ValueError: for an unknown task, ``num_episodes < 1`` or an invalid ``dataset_id`` (see
-            :func:`torchrl_mcnn.data.loading.validate_dataset_id`).
-        FileNotFoundError: if the shared folder or the policy file is missing.
+        ValueError: for an unknown task, ``num_episodes < 1``, an invalid ``dataset_id`` (see
+            :func:`torchrl_mcnn.data.loading.validate_dataset_id`), or a policy whose input/output
+            sizes do not fit the task's env (another task's policy).
+        FileNotFoundError: if the policy file (or, without ``policy_path``, the shared folder) is
+            missing; the message names the path and the ``policy_path`` / ``--policy-path`` setting.
         FileExistsError: if the dataset id already exists and ``force`` is false.
 
     Examples:
@@ -608,12 +704,13 @@ def build_expert_dataset(
         raise ValueError(f"num_episodes must be >= 1; got {num_episodes}.")
     dataset_id = dataset_id or spec.dataset_id
     validate_dataset_id(dataset_id)
-    policy_path_hint = Path("policies") / f"{task}-v0.pickle"
-    policy_file = _shared_file(shared_data, str(policy_path_hint))
-    _check_new_dataset(dataset_id, force=force)
+    policy_file = expert_policy_path(task, policy_path=policy_path, shared_data=shared_data)
+    # the shared layout keeps its relative name in the metadata; another file is named by its file name
+    policy_path_hint = Path("policies") / policy_file.name if policy_path is None else Path(policy_file.name)
     start = time.perf_counter()
-    policy = load_dapg_policy(task, shared_data)
     env = make_adroit_env(spec.env_id, spec.horizon)
+    policy = _load_expert(task, policy_file, env)  # before anything is deleted
+    _check_new_dataset(dataset_id, force=force)
 
     buffers, episodes = [], []
     seeds = _episode_seeds(seed, int(num_episodes))
@@ -625,7 +722,8 @@ def build_expert_dataset(
     summary = _summary(episodes, spec)
     description = (
         f"D4RL {task}-expert rebuilt: {num_episodes} episodes of {spec.horizon} steps (D4RL: 5000) in {spec.env_id} "
-        f"(gymnasium-robotics), sampled from the hand_dapg DAPG expert policy ({policy_path_hint}) with its Gaussian "
+        f"(gymnasium-robotics), sampled from the DAPG expert policy {policy_path_hint} (sha256 "
+        f"{_sha256(policy_file)[:16]}...) with its Gaussian "
         "noise (mean + exp(log_std) * N(0, 1), as mjrl's get_action and D4RL), actions clipped to [-1, 1] (what the "
         f"env executes). Seeded by np.random.SeedSequence({seed}).spawn(n): per-episode env reset seed and noise "
         f"stream. Mean return {summary['mean_return']:.1f}, normalized score {summary['normalized_score']:.1f}, "
@@ -669,13 +767,13 @@ def _main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="roll a DAPG expert policy out")
-    ev.add_argument("--task", choices=sorted(_EXPERT_TASKS), required=True)
+    ev.add_argument("--task", choices=sorted(EXPERT_TASKS), required=True)
     ev.add_argument("--mode", choices=["mean", "sample"], default="mean")
     ev.add_argument("--episodes", type=int, default=20)
     ev.add_argument("--horizon", type=int, default=None)
     ev.add_argument("--seed", type=int, default=0)
     bd = sub.add_parser("build", help="build a local Minari dataset")
-    bd.add_argument("dataset", choices=["door-human", "pen-expert", "door-expert"])
+    bd.add_argument("dataset", choices=["door-human", *sorted(EXPERT_TASKS.values())])
     bd.add_argument("--episodes", type=int, default=100, help="expert datasets only")
     bd.add_argument("--seed", type=int, default=0)
     bd.add_argument("--dataset-id", default=None)
@@ -685,24 +783,32 @@ def _main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             "--shared-data", default=None, help=f"hand_dapg folder (default ${SHARED_DATA_ENV_VAR})"
         )
         p.add_argument("--json", default=None, help="also write the result as JSON to this file")
+    for p in (ev, bd):
+        p.add_argument(
+            "--policy-path", default=None,
+            help="DAPG policy file of the expert task (default <shared-data>/policies/<task>-v0.pickle)",
+        )  # fmt: skip
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
     if args.command == "evaluate":
         result = evaluate_dapg_policy(
             args.task, episodes=args.episodes, mode=args.mode, seed=args.seed, horizon=args.horizon,
-            shared_data=args.shared_data,
+            shared_data=args.shared_data, policy_path=args.policy_path,
         )  # fmt: skip
     else:
         start = time.perf_counter()
         if args.dataset == "door-human":
+            if args.policy_path is not None:
+                raise SystemExit("--policy-path applies to the expert datasets, not door-human.")
             ds = build_door_human_dataset(
                 shared_data=args.shared_data, dataset_id=args.dataset_id, seed=args.seed, force=args.force
             )
         else:
             ds = build_expert_dataset(
                 args.dataset.split("-")[0], num_episodes=args.episodes, seed=args.seed,
-                shared_data=args.shared_data, dataset_id=args.dataset_id, force=args.force,
+                shared_data=args.shared_data, policy_path=args.policy_path, dataset_id=args.dataset_id,
+                force=args.force,
             )  # fmt: skip
         meta = ds.storage.metadata
         result = {

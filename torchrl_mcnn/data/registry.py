@@ -1,14 +1,17 @@
 """The project's datasets by name, and how to build each one.
 
-``pointmaze-{umaze,medium,large}`` are built by :mod:`torchrl_mcnn.data.pointmaze`; ``door-human``,
-``door-expert`` and ``pen-expert`` by :mod:`torchrl_mcnn.data.adroit` (imported only when one of them
-is built, since it needs the hand_dapg shared data). The dataset ids are the tasks'
-``dataset_id`` (:data:`torchrl_mcnn.tasks.TASKS`).
+``pointmaze-{umaze,medium,large}`` are built by :mod:`torchrl_mcnn.data.pointmaze`; ``door-human``
+and the ``{door,pen,hammer,relocate}-expert`` datasets by :mod:`torchrl_mcnn.data.adroit` (imported
+only when one of them is built, since it needs the hand_dapg shared data or a DAPG policy file:
+``hammer-expert`` and ``relocate-expert`` need ``policy_path``, the shared folder holds only door's
+and pen's policies). The dataset ids are the tasks' ``dataset_id``
+(:data:`torchrl_mcnn.tasks.TASKS`). The Franka Kitchen tasks use Minari's own ``D4RL/kitchen/*-v2``
+datasets (``minari.load_dataset(id, download=True)``), which are not built here.
 
 Examples:
     >>> from torchrl_mcnn.data.registry import DATASETS, dataset_id
     >>> sorted(DATASETS)
-    ['door-expert', 'door-human', 'pen-expert', 'pointmaze-large', 'pointmaze-medium', 'pointmaze-umaze']
+    ['door-expert', 'door-human', 'hammer-expert', 'pen-expert', 'pointmaze-large', 'pointmaze-medium', 'pointmaze-umaze', 'relocate-expert']
     >>> dataset_id("pointmaze-umaze")
     'mcnn/pointmaze/umaze-v0'
 """
@@ -31,6 +34,8 @@ DATASETS: dict[str, str] = {
     "door-human": "AdroitHandDoor, the 25 human demonstrations (hand_dapg shared data)",
     "door-expert": "AdroitHandDoor, rollouts of the DAPG expert policy",
     "pen-expert": "AdroitHandPen, rollouts of the DAPG expert policy",
+    "hammer-expert": "AdroitHandHammer, rollouts of a DAPG expert policy you provide (--policy-path)",
+    "relocate-expert": "AdroitHandRelocate, rollouts of a DAPG expert policy you provide (--policy-path)",
 }
 
 
@@ -61,7 +66,7 @@ def build_dataset(name: str, **kwargs):
     (``total_steps``, ``seed``, ``dataset_id``, ``eval_episodes``, ``progress``, ``force``),
     ``torchrl_mcnn.data.adroit.build_door_human_dataset`` (``shared_data``, ``dataset_id``, ``seed``,
     ``progress``, ``force``) or ``torchrl_mcnn.data.adroit.build_expert_dataset`` (``num_episodes``,
-    ``seed``, ``shared_data``, ``dataset_id``, ``progress``, ``force``). Every builder checks
+    ``seed``, ``shared_data``, ``policy_path``, ``dataset_id``, ``progress``, ``force``). Every builder checks
     ``dataset_id`` with :func:`torchrl_mcnn.data.loading.validate_dataset_id` before it collects,
     writes or deletes anything.
 
