@@ -61,13 +61,13 @@ def test_resume_takes_exactly_the_same_steps(datasets_path, tmp_path):
     policy_b, loss_b, rb_b = fresh()
     torch.manual_seed(123)
     utils.train_policy(policy_b, loss_b, rb_b, run_dir=tmp_path / "b", max_steps_this_call=23, **kw)
-    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["step"] == 23
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 23
     torch.manual_seed(999)  # whatever happens in between, the checkpoint restores the RNG
     policy_c, loss_c, rb_c = fresh()
     utils.train_policy(policy_c, loss_c, rb_c, run_dir=tmp_path / "b", **kw)
     assert int(loss_c.step) == int(loss_a.step) == 50
     for (k, a), (_, c) in zip(policy_a.state_dict().items(), policy_c.state_dict().items(), strict=True):
-        assert torch.equal(a, c), k
+        assert torch.equal(a, c) if isinstance(a, torch.Tensor) else a == c, k  # extra state (squash) is a dict
 
 
 def test_memory_diagnostics_on_a_sample_of_the_training_data(datasets_path, tmp_path):
@@ -123,11 +123,11 @@ def test_ctrl_c_writes_a_checkpoint_and_the_same_command_resumes(datasets_path, 
     out = log_path.read_text()
     assert proc.returncode != 0, out
     assert "interrupted at step" in out
-    step = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
+    step = torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"]
     assert step > 0
     resumed = subprocess.run(cmd[:-4] + [f"optim.steps={step + 5}", "eval.interval=0", "progress=false",
                                          "eval.final_episodes=1"],
                              env=env, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert f"training from step {step} to {step + 5}" in resumed.stdout + resumed.stderr
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == step + 5
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == step + 5

@@ -11,7 +11,7 @@ num_episodes: null        # keep the first N episodes (e.g. 5, 10, 25, 100 exper
 num_steps: null           # or keep the first N transitions (PointMaze: 10000, 100000, 1000000)
 build: {}                 # passed to the dataset builder when the local dataset is missing
 seed: 0
-device: cpu
+device: cpu               # checked up front (a device this machine lacks is an error); training runs on the CPU
 
 memory:                   # the paper's fixed setting
   builder: neural_gas     # neural_gas | kmeans | random
@@ -55,7 +55,7 @@ checkpoint:
   interval: 2000
   resume: true
 
-run_dir: null             # default: outputs/<task>/<method>/seed<seed>
+run_dir: null             # default: outputs/<task>/<method>/seed<seed> (a Minari id's "/" written "__")
 progress: true
 
 hydra:

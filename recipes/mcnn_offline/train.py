@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -27,8 +28,15 @@ log = logging.getLogger("mcnn_offline")
 
 def run(cfg) -> dict:
     cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    utils.validate_config(cfg)  # bad values fail here, naming the key, before any data is loaded
+    if str(cfg["device"]) != "cpu":
+        log.warning("device=%s is available, but this recipe trains and evaluates on the CPU", cfg["device"])
     torch.manual_seed(cfg["seed"])
-    run_dir = Path(cfg["run_dir"] or f"outputs/{cfg['task']}/{cfg['method']}/seed{cfg['seed']}")
+    # the default folder is outputs/<task>/<method>/seed<seed>, a Minari id's "/" written "__", never outside outputs/
+    run_dir = Path(cfg["run_dir"]) if cfg["run_dir"] else utils.default_run_dir(cfg)
+    if cfg["checkpoint"]["resume"] and cfg["method"] in utils.TRAINED_METHODS:
+        # before config.json is overwritten: a checkpoint is only resumed with the config that wrote it
+        utils.check_resume_config(run_dir / "checkpoint.pt", cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
 
@@ -60,7 +68,7 @@ def run(cfg) -> dict:
         history = utils.train_policy(
             policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
             checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=cfg["eval"]["interval"],
-            log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"],
+            log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=cfg,
         )
 
     # 4. final evaluation on the shared episode seeds
@@ -78,7 +86,12 @@ def run(cfg) -> dict:
 
 @hydra.main(config_path=".", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
-    run(cfg)
+    try:
+        run(cfg)
+    except KeyboardInterrupt as stop:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the checkpoint is written: exit quietly
+        log.warning("stopped (%s); the checkpoint is written: run the same command again to resume", stop)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

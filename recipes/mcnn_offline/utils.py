@@ -6,12 +6,16 @@ piece from the config, and ``train.py`` reads top to bottom.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import math
 import os
+import pickle
+import re
 import signal
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.checkpoint import GlobalRNGState
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.objectives import BCLoss
@@ -37,6 +42,195 @@ logger = logging.getLogger("mcnn_offline")
 TRAINED_METHODS = ("mcnn", "mlp_bc", "mcnn_interp", "mlp_bc_oversample")
 NONPARAMETRIC_METHODS = ("nn1", "vinn")
 METHODS = TRAINED_METHODS + NONPARAMETRIC_METHODS
+
+
+# ----------------------------------------------------------------------------- config
+def _get(cfg: Mapping[str, Any], key: str) -> Any:
+    """``cfg["a"]["b"]`` for ``key="a.b"`` (``None`` where a level is missing)."""
+    value: Any = cfg
+    for part in key.split("."):
+        if not isinstance(value, Mapping) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
+def _check_int(cfg: Mapping[str, Any], key: str, *, minimum: int, optional: bool = False, what: str = "") -> None:
+    value = _get(cfg, key)
+    if value is None and optional:
+        return
+    integral = isinstance(value, int) or (isinstance(value, float) and math.isfinite(value) and value.is_integer())
+    if isinstance(value, bool) or not integral or value < minimum:
+        bound = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(
+            f"Config key {key!r} must be {bound}{' or null' if optional else ''}{what}, got {value!r}. "
+            f"Fix it in config.yaml or on the command line (e.g. {key}={max(minimum, 1)})."
+        )
+
+
+def _check_device(value: Any) -> None:
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"Config key 'device' must be a torch device such as 'cpu' or 'cuda', got {value!r} ({err})."
+        ) from None
+    if device.type == "cpu":
+        return
+    backend = getattr(torch, device.type, None)
+    available = bool(backend is not None and hasattr(backend, "is_available") and backend.is_available())
+    if not available:
+        raise ValueError(
+            f"Config key 'device' is {value!r}, but this machine has no {device.type.upper()} device "
+            f"(torch.{device.type}.is_available() is False). Pass device=cpu."
+        )
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(
+            f"Config key 'device' is {value!r}, but only {torch.cuda.device_count()} CUDA device(s) are visible."
+        )
+
+
+def validate_config(cfg: Mapping[str, Any]) -> None:
+    """Checks the recipe config up front, so that a bad value fails at once with the key's name.
+
+    Raises:
+        ValueError: naming the first bad key (``method``, ``task``, ``optim.steps``, ``optim.batch_size``,
+            ``optim.lr``, ``device``, ...) and a valid value.
+    """
+    method = cfg.get("method")
+    if method not in METHODS:
+        raise ValueError(f"Config key 'method' is {method!r}; known methods: {', '.join(METHODS)}.")
+    task = cfg.get("task")
+    if not isinstance(task, str) or not task.strip():
+        raise ValueError(f"Config key 'task' must be a task name or a Minari id, got {task!r}.")
+    _check_int(cfg, "seed", minimum=0)
+    _check_int(cfg, "num_episodes", minimum=1, optional=True)
+    _check_int(cfg, "num_steps", minimum=1, optional=True)
+    _check_int(cfg, "eval.final_episodes", minimum=1)
+    if method in TRAINED_METHODS:
+        _check_int(cfg, "optim.steps", minimum=1, what=" (the number of gradient steps)")
+        _check_int(cfg, "optim.batch_size", minimum=1)
+        lr = _get(cfg, "optim.lr")
+        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
+            raise ValueError(
+                f"Config key 'optim.lr' must be a positive finite number, got {lr!r} (e.g. optim.lr=3e-4)."
+            )
+        _check_int(cfg, "checkpoint.interval", minimum=0, what=" (0: only the final/interrupt checkpoint)")
+        _check_int(cfg, "eval.interval", minimum=0, what=" (0: no evaluation during training)")
+        if _get(cfg, "eval.interval"):
+            _check_int(cfg, "eval.episodes", minimum=1)
+        cells = _get(cfg, "network.num_cells")
+        bad_cell = any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in cells or ())
+        if cells is not None and (not isinstance(cells, (list, tuple)) or bad_cell):
+            raise ValueError(f"Config key 'network.num_cells' must be a list of positive integers, got {cells!r}.")
+    _check_device(cfg.get("device", "cpu"))
+
+
+_SAFE_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
+
+
+def safe_path_component(value: Any, key: str) -> str:
+    """``value`` as one folder name: a Minari id's ``/`` becomes ``__``; ``..``, absolute paths, odd characters refused.
+
+    Examples:
+        >>> safe_path_component("mcnn/pointmaze/umaze-v0", "task")
+        'mcnn__pointmaze__umaze-v0'
+    """
+    text = str(value)
+    parts = text.split("/")
+    bad = [p for p in parts if p in (".", "..") or not _SAFE_PART.match(p)]
+    if not text or bad:
+        raise ValueError(
+            f"Config key {key!r} is {text!r}, which cannot name a folder under outputs/ (offending part "
+            f"{bad[0] if bad else text!r}: only letters, digits, '._+=-' and '/' between parts; no '..', no "
+            f"absolute path). Pass a task name or Minari id, or choose the folder with run_dir=..."
+        )
+    return "__".join(parts)
+
+
+def default_run_dir(cfg: Mapping[str, Any], root: str | os.PathLike = "outputs") -> Path:
+    """``<root>/<task>/<method>/seed<seed>`` with each part made a safe folder name; always inside ``root``.
+
+    Raises:
+        ValueError: when ``task`` or ``method`` holds ``..``, an absolute path or a character a folder name cannot.
+    """
+    base = Path(root)
+    run_dir = base / safe_path_component(cfg["task"], "task") / safe_path_component(cfg["method"], "method") / (
+        f"seed{int(cfg['seed'])}"
+    )
+    if not run_dir.resolve().is_relative_to(base.resolve()):  # belt and braces: e.g. a symlinked part
+        raise ValueError(f"The default run folder {str(run_dir)!r} resolves outside {str(base)!r}; pass run_dir=...")
+    return run_dir
+
+
+#: Config keys that may differ between a checkpoint and the run that resumes it. Everything else (data, method,
+#: memory, network, optimizer, seed, ...) decides what the saved weights and RNG states mean, so a change is refused.
+#: ``optim.steps``: extending (or shortening) a run is legitimate; ``eval.*``, ``logger.*``, ``progress``: evaluation
+#: and reporting only (evaluation draws no training randomness); ``checkpoint.*``: how often to save;
+#: ``run_dir``: the same folder may be spelled differently; ``download``: where the same dataset comes from.
+RESUMABLE_KEYS: tuple[str, ...] = (
+    "optim.steps", "eval.*", "logger.*", "progress", "checkpoint.*", "run_dir", "download",
+)
+
+
+def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(cfg, Mapping):
+        return {prefix: cfg}
+    out: dict[str, Any] = {}
+    for key, value in cfg.items():
+        name = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, Mapping) and value:
+            out.update(_flatten(value, name))
+        else:
+            out[name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _resumable(key: str) -> bool:
+    return any(key == k or (k.endswith(".*") and key.startswith(k[:-1])) for k in RESUMABLE_KEYS)
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """``{dotted key: (saved, current)}`` for the keys that differ and may not (see :data:`RESUMABLE_KEYS`)."""
+    a, b = _flatten(saved), _flatten(current)
+    missing = "<not set>"
+    return {
+        k: (a.get(k, missing), b.get(k, missing))
+        for k in sorted(set(a) | set(b))
+        if not _resumable(k) and a.get(k, missing) != b.get(k, missing)
+    }
+
+
+def check_resume_config(ckpt: Path, cfg: Mapping[str, Any]) -> None:
+    """Refuses to resume ``ckpt`` (when it exists) with a config that differs from the one that wrote it.
+
+    The checkpoint stores its config; one without it falls back to ``config.json`` beside it.
+
+    Raises:
+        ValueError: naming every differing key, with both values, and how to start over instead.
+        RuntimeError: if the checkpoint cannot be loaded safely (see :func:`read_checkpoint`).
+    """
+    if not ckpt.exists():
+        return
+    saved = read_checkpoint(ckpt).get("config")
+    if saved is None and (ckpt.parent / "config.json").exists():
+        saved = json.loads((ckpt.parent / "config.json").read_text())
+    if saved is None:
+        logger.warning("%s stores no config: resuming without checking that the config is unchanged", ckpt)
+        return
+    _raise_on_differences(ckpt, saved, cfg)
+
+
+def _raise_on_differences(ckpt: Path, saved: Mapping[str, Any], cfg: Mapping[str, Any]) -> None:
+    diff = config_differences(saved, cfg)
+    if diff:
+        lines = "; ".join(f"{k}: {old!r} in the checkpoint, {new!r} now" for k, (old, new) in diff.items())
+        raise ValueError(
+            f"Cannot resume {str(ckpt)!r}: the config differs from the one that wrote it ({lines}). Resuming would "
+            f"ignore the new values or fail to load the weights. Pass checkpoint.resume=false to start over in this "
+            f"folder (its checkpoint is overwritten), or a new run_dir=... (keys that may change on resume: "
+            f"{', '.join(RESUMABLE_KEYS)})."
+        )
 
 
 # ----------------------------------------------------------------------------- data
@@ -60,25 +254,111 @@ class Dataset:
         return self.data["action"]
 
 
+def _env_spec_from_metadata(metadata: Mapping[str, Any], key: str) -> dict[str, Any] | None:
+    """The env spec Minari stores under ``key`` (``eval_env_spec`` / ``env_spec``) as a plain dict.
+
+    minari 0.5.4 keeps both as JSON strings in the dataset's metadata; ``MinariDataset.spec`` exposes
+    only ``env_spec``, and ``recover_environment(eval_env=True)`` would build the env (and import
+    whatever ``entry_point`` the metadata names), so the id, horizon and kwargs are read from the
+    JSON instead.
+    """
+    raw = metadata.get(key)
+    if raw is None:
+        return None
+    if isinstance(raw, str):
+        try:
+            spec = json.loads(raw)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"The dataset's {key!r} metadata is not valid JSON ({err}).") from None
+    else:  # a gymnasium EnvSpec (other minari versions)
+        spec = {"id": raw.id, "max_episode_steps": raw.max_episode_steps, "kwargs": dict(raw.kwargs or {}),
+                "additional_wrappers": list(getattr(raw, "additional_wrappers", ()) or ())}
+    if not isinstance(spec, Mapping) or not isinstance(spec.get("id"), str):
+        raise ValueError(f"The dataset's {key!r} metadata names no env id: {str(raw)[:200]!r}.")
+    return dict(spec)
+
+
 def _task_for_minari_id(dataset_id: str, dataset) -> TaskSpec:
-    """A TaskSpec for a Minari dataset that is not one of the project's (e.g. ``D4RL/pen/human-v2``)."""
-    env_spec = dataset.spec.eval_env_spec or dataset.spec.env_spec
-    if env_spec is None:
-        raise ValueError(f"Minari dataset {dataset_id!r} stores no env spec, so it cannot be evaluated.")
-    horizon = env_spec.max_episode_steps or 1000
+    """A TaskSpec for a Minari dataset that is not one of the project's (e.g. ``D4RL/pen/human-v2``).
+
+    The evaluation env is the dataset's ``eval_env_spec`` (else its ``env_spec``): id, horizon
+    (``max_episode_steps``) and kwargs. An env the project knows keeps the project's success rule;
+    other Adroit envs count a success as for door; PointMaze envs and every other env ("generic")
+    succeed when ``info["success"]`` is set on any step (never, for an env that does not report it).
+    """
+    import gymnasium
+    import gymnasium_robotics
+
+    gymnasium.register_envs(gymnasium_robotics)
     meta = dataset.storage.metadata
-    family = "pointmaze" if "Maze" in env_spec.id else "adroit"
+    spec = _env_spec_from_metadata(meta, "eval_env_spec") or _env_spec_from_metadata(meta, "env_spec")
+    if spec is None:
+        raise ValueError(
+            f"Minari dataset {dataset_id!r} stores no env spec (neither eval_env_spec nor env_spec in its "
+            f"metadata), so it cannot be evaluated."
+        )
+    env_id = spec["id"]
+    if env_id not in gymnasium.registry:
+        # the spec's entry_point is not used: importing and calling what a dataset file names would run its code
+        raise ValueError(
+            f"Minari dataset {dataset_id!r} is evaluated in {env_id!r}, which is not a registered gymnasium env. "
+            f"Install (and import) the package that registers it."
+        )
+    if spec.get("additional_wrappers"):
+        logger.warning(
+            "%s: the env spec lists wrappers %s, which evaluation does not apply",
+            dataset_id, [w.get("name", w) if isinstance(w, Mapping) else w for w in spec["additional_wrappers"]],
+        )
+    horizon = spec.get("max_episode_steps")
+    if horizon is None:
+        horizon = 1000
+        logger.warning("%s: the env spec has no max_episode_steps; evaluating %d-step episodes", dataset_id, horizon)
+    known = next((t for t in TASKS.values() if t.env_id == env_id), None)
+    if known is not None:
+        family, success_steps = known.family, known.success_steps
+    elif env_id.startswith("AdroitHand"):
+        family, success_steps = "adroit", 25
+    elif env_id.startswith("PointMaze"):
+        family, success_steps = "pointmaze", None
+    else:  # not in TaskSpec's Literal; evaluation treats every non-Adroit family alike
+        family, success_steps = "generic", None
     return TaskSpec(
         name=dataset_id,
-        env_id=env_spec.id,
+        env_id=env_id,
         horizon=int(horizon),
         family=family,
         dataset_id=dataset_id,
         ref_min_score=meta.get("ref_min_score"),
         ref_max_score=meta.get("ref_max_score"),
-        success_steps=25 if family == "adroit" else None,
-        env_kwargs=dict(env_spec.kwargs or {}),
+        success_steps=success_steps,
+        env_kwargs=dict(spec.get("kwargs") or {}),
     )
+
+
+def check_finite_data(data: TensorDict, dataset_id: str, keys: tuple[str, ...] = ("observation", "action")) -> None:
+    """Raises if a training entry holds NaN or inf, naming the key, the first bad row and its episode.
+
+    Examples:
+        >>> td = TensorDict(observation=torch.tensor([[0.0], [float("nan")]]), action=torch.zeros(2, 1), batch_size=[2])
+        >>> check_finite_data(td, "x")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: Training data 'x': 'observation' holds 1 NaN/inf value(s); the first is in row 1, ...
+    """
+    for key in keys:
+        value = data.get(key)
+        if not value.is_floating_point():
+            continue
+        bad = ~torch.isfinite(value.reshape(value.shape[0], -1))
+        if bad.any():
+            row = int(bad.any(-1).nonzero()[0])
+            col = int(bad[row].nonzero()[0])
+            episode = f" (episode {int(data['episode'][row])})" if "episode" in data.keys() else ""
+            raise ValueError(
+                f"Training data {dataset_id!r}: {key!r} holds {int(bad.sum())} NaN/inf value(s); the first is in "
+                f"row {row}{episode}, column {col} ({float(value.reshape(value.shape[0], -1)[row, col])}). Clean the "
+                f"dataset, or keep only the rows before it with num_steps / num_episodes."
+            )
 
 
 def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
@@ -111,6 +391,7 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
         if num_steps > td.shape[0]:
             raise ValueError(f"num_steps={num_steps} but {dataset_id!r} holds {td.shape[0]} transitions.")
         td = td[:num_steps]
+    check_finite_data(td, dataset_id)
     meta = minari_ds.storage.metadata
     ref_min = meta.get("ref_min_score", task.ref_min_score)
     ref_max = meta.get("ref_max_score", task.ref_max_score)
@@ -120,11 +401,21 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
 
 
 # ----------------------------------------------------------------------------- policies
-def _action_bounds(task: TaskSpec) -> tuple[torch.Tensor, torch.Tensor]:
-    env = make_env(task)
-    space = env.action_spec.space
-    low, high = space.low.clone(), space.high.clone()
-    env.close()
+def _action_bounds(ds: Dataset) -> tuple[torch.Tensor, torch.Tensor]:
+    """The evaluation env's action bounds, after checking that its observations and actions match the data."""
+    env = make_env(ds.task)
+    try:
+        space = env.action_spec.space
+        low, high = space.low.clone(), space.high.clone()
+        env_obs = tuple(env.observation_spec["observation"].shape)
+    finally:
+        env.close()
+    for what, env_shape, data in (("observation", env_obs, ds.obs), ("action", tuple(low.shape), ds.act)):
+        if env_shape != tuple(data.shape[1:]):
+            raise ValueError(
+                f"Dataset {ds.name!r} has {what}s of shape {tuple(data.shape[1:])}, but its evaluation env "
+                f"{ds.task.env_id!r} has {what}s of shape {env_shape}: the dataset was not recorded in this env."
+            )
     return low, high
 
 
@@ -142,7 +433,7 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
     if method == "vinn":
         return VINNActor(obs, act, k=int(cfg.get("vinn_k", 10))), None, None
     torch.manual_seed(seed)
-    low, high = _action_bounds(ds.task)
+    low, high = _action_bounds(ds)
     mem = cfg["memory"]
     net = cfg["network"]
     cells = list(net.get("num_cells", [256, 256]))
@@ -253,17 +544,37 @@ class GracefulExit:
     """Ctrl-C (SIGINT) or SIGTERM asks the training loop to stop at the next step boundary.
 
     The loop then writes its checkpoint and raises ``KeyboardInterrupt``; nothing is interrupted
-    half-way through an optimizer step. A second signal interrupts at once.
+    half-way through an optimizer step or a checkpoint write. Further signals while a step or the
+    checkpoint write is running are deferred (counted in :attr:`count`), so pressing Ctrl-C twice
+    cannot lose the checkpoint. Inside :meth:`interruptible` (evaluation, which changes no training
+    state) a signal interrupts at once.
     """
 
     def __init__(self):
         self.requested: int | None = None
+        self.count = 0
+        self._interruptible = False
         self._old: dict = {}
 
     def _handler(self, signum, frame):
-        if self.requested is not None:
-            raise KeyboardInterrupt(f"signal {signum} (second)")
-        self.requested = signum
+        self.count += 1
+        name = signal.Signals(signum).name
+        if self.requested is None:
+            self.requested = signum
+            logger.warning("%s: stopping at the next step boundary, then writing a checkpoint", name)
+        else:
+            logger.warning("%s again: already stopping, the checkpoint is written first", name)
+        if self._interruptible:
+            raise KeyboardInterrupt(f"{name} during evaluation")
+
+    @contextlib.contextmanager
+    def interruptible(self) -> Iterator[None]:
+        """A block that a signal may interrupt at once (it must change no state the checkpoint holds)."""
+        self._interruptible = True
+        try:
+            yield
+        finally:
+            self._interruptible = False
 
     def __enter__(self):
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -276,35 +587,141 @@ class GracefulExit:
     def __exit__(self, *exc):
         for sig, old in self._old.items():
             signal.signal(sig, old)
+        self._old.clear()
         return False
 
 
-def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict]) -> None:
-    """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG."""
+# Why not torchrl.checkpoint.Checkpoint (torchrl 0.14.1): it writes a directory or ZIP tree with a manifest, not the
+# single documented ``checkpoint.pt`` users and tools read, and adds nothing we lack here (weights-only loading and an
+# atomic os.replace); its GlobalRNGState, which stores every RNG as tensors and plain values, is used as is.
+CHECKPOINT_FORMAT = 2  # 1: pickled numpy RNG state (needs weights_only=False, refused now); 2: weights-only
+_CHECKPOINT_KEYS = ("format", "step", "policy", "loss", "optim", "rng", "history")
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with numpy and 0-d tensor scalars made Python numbers, tuples made lists (weights-only safe)."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        return value.item()
+    return value
+
+
+def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict],
+                    config: Mapping[str, Any] | None = None) -> None:
+    """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG, config.
+
+    Every value is a tensor or a plain container, so :func:`read_checkpoint` loads it with
+    ``torch.load(weights_only=True)``. The file is written next to ``path``, flushed to disk and
+    renamed over it: a crash or a signal leaves the previous checkpoint or the new one, never half of one.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {
-        "step": step,
+        "format": CHECKPOINT_FORMAT,
+        "step": int(step),
         "policy": policy.state_dict(),
         "loss": loss.state_dict() if loss is not None else None,
         "optim": optim.state_dict() if optim is not None else None,
-        "torch_rng": torch.get_rng_state(),
-        "numpy_rng": np.random.get_state(),
-        "history": history,
+        "rng": GlobalRNGState().state_dict(),
+        "history": _plain(history),
+        "config": _plain(config) if config is not None else None,
     }
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows it
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
-def load_checkpoint(path: Path, *, policy, loss, optim) -> tuple[int, list[dict]]:
-    state = torch.load(path, weights_only=False)
-    policy.load_state_dict(state["policy"])
-    if loss is not None and state["loss"] is not None:
-        loss.load_state_dict(state["loss"])
-    if optim is not None and state["optim"] is not None:
-        optim.load_state_dict(state["optim"])
-    torch.set_rng_state(state["torch_rng"])
-    np.random.set_state(state["numpy_rng"])
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """Loads a checkpoint with ``torch.load(weights_only=True)``: tensors and plain containers only, no code runs.
+
+    Raises:
+        RuntimeError: the file holds other objects (tampered, or written before weights-only checkpoints),
+            is damaged, or is not a checkpoint of this recipe; the message says how to start over.
+    """
+    start_over = "Delete it, or pass checkpoint.resume=false (start over in this folder) or a new run_dir=..."
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if "weights only load failed" not in str(err).lower():
+            raise RuntimeError(
+                f"Checkpoint {str(path)!r} is damaged or not a torch file ({err}). {start_over}"
+            ) from None
+        boilerplate = ("weights only load failed", "check the documentation", "please file an issue")
+        why = " ".join(
+            line.strip() for line in str(err).splitlines()
+            if line.strip() and not line.strip().lower().startswith(boilerplate)
+        )
+        raise RuntimeError(
+            f"Refusing to load checkpoint {str(path)!r}: it holds objects other than tensors and plain containers, "
+            f"and unpickling them could run code (torch.load with weights_only=True: {why or 'unsupported content'}). "
+            f"It was tampered with, or written by an older version of this recipe. {start_over}"
+        ) from None
+    except Exception as err:  # truncated zip, empty file, garbage: torch raises RuntimeError, EOFError, KeyError, ...
+        raise RuntimeError(
+            f"Checkpoint {str(path)!r} is damaged or not a torch file ({type(err).__name__}: {err}). {start_over}"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in _CHECKPOINT_KEYS) or (
+        state["format"] != CHECKPOINT_FORMAT
+    ):
+        have = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise RuntimeError(
+            f"{str(path)!r} is not a checkpoint of this recipe (format {CHECKPOINT_FORMAT} with keys "
+            f"{list(_CHECKPOINT_KEYS)}; it has {have}). {start_over}"
+        )
+    return state
+
+
+def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
+                    config: Mapping[str, Any] | None = None) -> tuple[int, list[dict]]:
+    """Restores what :func:`save_checkpoint` wrote; returns ``(step, history)``.
+
+    Raises:
+        RuntimeError: see :func:`read_checkpoint`; or the weights do not fit ``policy``/``loss``/``optim``.
+        ValueError: ``config`` (or ``lr``) differs from the checkpoint's in a key that may not change.
+    """
+    state = read_checkpoint(path)
+    if config is not None and state.get("config") is not None:
+        _raise_on_differences(path, state["config"], config)
+    if lr is not None and optim is not None and state["optim"] is not None:
+        saved_lr = state["optim"]["param_groups"][0].get("lr")
+        if saved_lr is not None and float(saved_lr) != float(lr):
+            raise ValueError(
+                f"Cannot resume {str(path)!r} with lr={lr}: it was trained with lr={saved_lr} (optim.lr), and the "
+                f"optimizer state would silently keep the old value. Pass the same lr, checkpoint.resume=false, "
+                f"or a new run_dir=..."
+            )
+    try:
+        policy.load_state_dict(state["policy"])
+        if loss is not None and state["loss"] is not None:
+            loss.load_state_dict(state["loss"])
+        if optim is not None and state["optim"] is not None:
+            optim.load_state_dict(state["optim"])
+    except (RuntimeError, KeyError, ValueError) as err:
+        first = str(err).strip().splitlines()[0]
+        raise RuntimeError(
+            f"Checkpoint {str(path)!r} does not fit this policy (was it written with another method, network or "
+            f"memory setting?): {first}. Pass checkpoint.resume=false or a new run_dir=..."
+        ) from err
+    GlobalRNGState().load_state_dict(state["rng"])
     return int(state["step"]), list(state["history"])
 
 
@@ -324,12 +741,17 @@ def train_policy(
     progress: bool = True,
     resume: bool = True,
     max_steps_this_call: int | None = None,
+    config: Mapping[str, Any] | None = None,
 ) -> list[dict]:
     """The training loop: sample, loss, step; periodic eval, logging and checkpoints.
 
     With ``resume`` and a checkpoint in ``run_dir``, training continues from it with the same
     RNG state, so a run interrupted and resumed takes exactly the same steps as one that was not.
-    ``max_steps_this_call`` stops early (for tests of the resume path).
+    ``config`` is stored in the checkpoint, and a resume whose config differs is refused (see
+    :data:`RESUMABLE_KEYS`). ``max_steps_this_call`` stops early (for tests of the resume path).
+
+    SIGINT/SIGTERM stop at the next step boundary (see :class:`GracefulExit`): the checkpoint is
+    written with the signal handlers still installed, then ``KeyboardInterrupt`` is raised.
     """
     from tqdm.auto import tqdm
 
@@ -337,15 +759,20 @@ def train_policy(
     ckpt = run_dir / "checkpoint.pt" if run_dir is not None else None
     start, history = 0, []
     if resume and ckpt is not None and ckpt.exists():
-        start, history = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim)
+        start, history = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim, lr=lr, config=config)
         logger.info("resumed from %s at step %d", ckpt, start)
     step = start
     stop = steps if max_steps_this_call is None else min(steps, start + max_steps_this_call)
     logger.info("training from step %d to %d", start, stop)
+
+    def save() -> None:
+        if ckpt is not None:
+            save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history, config=config)
+
     bar = tqdm(total=steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     t0 = time.perf_counter()
-    try:
-        with GracefulExit() as stopper:
+    with GracefulExit() as stopper:
+        try:
             while step < stop:
                 if stopper.requested is not None:
                     raise KeyboardInterrupt(f"signal {stopper.requested}")
@@ -360,21 +787,28 @@ def train_policy(
                     log_fn({k: v.item() for k, v in out.items()}, step)
                     bar.set_postfix(loss=f"{out['loss_bc'].item():.4f}")
                 if eval_fn is not None and eval_interval and (step % eval_interval == 0 or step == steps):
-                    record = eval_fn(step)
+                    try:
+                        with stopper.interruptible():
+                            record = eval_fn(step)
+                    except BaseException as err:  # a signal may surface as another error inside the env/tensordict
+                        if stopper.requested is None:
+                            raise
+                        raise KeyboardInterrupt(f"signal {stopper.requested} during evaluation") from err
                     record["step"] = step
                     record["train_seconds"] = time.perf_counter() - t0
                     history.append(record)
                 if ckpt is not None and checkpoint_interval and step % checkpoint_interval == 0:
-                    save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history)
-    except KeyboardInterrupt:
-        logger.warning("interrupted at step %d: writing a checkpoint", step)
-        if ckpt is not None:
-            save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history)
-        raise
-    finally:
-        bar.close()
-    if ckpt is not None:
-        save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history)
+                    save()
+        except KeyboardInterrupt:
+            logger.warning("interrupted at step %d: writing a checkpoint", step)
+            save()
+            raise
+        finally:
+            bar.close()
+        save()
+        if stopper.requested is not None:  # a signal during the last step or the final save
+            logger.warning("interrupted after the last step (%d): the checkpoint is written", step)
+            raise KeyboardInterrupt(f"signal {stopper.requested}")
     return history
 
 
