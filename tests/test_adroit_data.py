@@ -213,8 +213,8 @@ def test_missing_file_inside_the_shared_folder(tmp_path, minari_root):
 
 
 def test_bad_expert_arguments(shared_dir, minari_root):
-    with pytest.raises(ValueError, match="hammer"):
-        build_expert_dataset("hammer", shared_data=shared_dir)
+    with pytest.raises(ValueError, match="walker"):
+        build_expert_dataset("walker", shared_data=shared_dir)
     with pytest.raises(ValueError, match="num_episodes"):
         build_expert_dataset("pen", num_episodes=0, shared_data=shared_dir)
     with pytest.raises(ValueError, match="mode"):
