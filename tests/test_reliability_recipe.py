@@ -48,14 +48,18 @@ def _record_pendulum(dataset_id: str, *, episodes: int = 2, steps: int = 60, nan
         for t in range(steps):
             a = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
             o, r, term, _, _ = env.step(a)
-            obs.append(o), acts.append(a), rews.append(r), terms.append(term), truncs.append(t == steps - 1)
+            obs.append(o)
+            acts.append(a)
+            rews.append(r)
+            terms.append(term)
+            truncs.append(t == steps - 1)
         obs = np.stack(obs)
         if nan_at is not None and nan_at[0] == ep:
             obs[nan_at[1], 1] = np.nan
         buffers.append(EpisodeBuffer(id=ep, seed=ep, observations=obs, actions=np.stack(acts), rewards=np.array(rews),
                                      terminations=np.array(terms), truncations=np.array(truncs), infos={}))
     minari.create_dataset_from_buffers(
-        dataset_id=dataset_id, buffer=buffers, env=env.spec, eval_env=env.spec, algorithm_name="uniform random",
+        dataset_id=dataset_id, buffer=buffers, env=env.spec, algorithm_name="uniform random",  # no eval_env
         action_space=env.action_space, observation_space=env.observation_space,
     )
     env.close()
@@ -252,6 +256,7 @@ def test_a_minari_id_whose_env_is_unknown_or_does_not_match_the_data(flat_id, tm
 
     ds = minari.load_dataset(flat_id)
     meta = dict(ds.storage.metadata)
+    assert "eval_env_spec" not in meta  # the other test evaluated it in its env_spec
 
     class _Storage:
         metadata = meta
