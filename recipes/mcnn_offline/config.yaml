@@ -23,16 +23,25 @@ memory:                   # the paper's fixed setting
   beta_schedule: official # official | constant | zero
   beta: 0.99
 
-interp:                   # mcnn_interp: the network is a full BC policy, memories blend in at inference
-  builder: random
-  fraction: 1.0
-  lamda: 1.0
+interp:                   # mcnn_interp, the variant: the MLP-BC network + every dataset point as a memory
+  ks: [1, 10]             # nearest memories in the memory term (1: 1-NN-like, 10: VINN-like kernel)
+  lambdas: [0.0, 0.3, 1.0, 3.0, 10.0, 1.0e9]   # 0: the memories alone (1-NN / VINN); 1e9: the network alone
+  temperature: 1.0        # the k-NN kernel softmax(-d / T) (VINN: 1)
+
+select:                   # how mlp_bc / mlp_bc_oversample / mcnn_interp choose the stopping step (and k, lambda)
+  mode: rollout           # rollout: validation episodes in the simulator | holdout: held-out demo episodes, no simulator
+  early_stop: true        # keep the best snapshot (every `interval` steps) instead of the last step
+  interval: 1000
+  val_episodes: 10        # rollout: episodes per candidate, seeds val_seed, val_seed+1, ... (disjoint from eval.seed)
+  val_seed: 50000
+  folds: 3                # holdout: leave-episodes-out folds
 
 oversample:               # mlp_bc_oversample: the rebuttal baseline
   k: 5
 
 network:
   num_cells: [256, 256]
+  input_norm: isotropic   # the network's input: none | zscore | zscore_clip | isotropic (memories are searched z-scored)
 
 optim:
   lr: 3.0e-4

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import sys
 from pathlib import Path
@@ -52,28 +53,49 @@ def run(cfg) -> dict:
             for k, v in values.items():
                 logger.log_scalar(f"train/{k}", v, step=step)
 
+    # snapshots at each candidate stopping step, for the selection (select.*) after training
+    selecting = cfg["method"] in utils.SELECTED_METHODS and (cfg["select"]["early_stop"] or cfg["method"] == "mcnn_interp")
+    snapshots = utils.Snapshots(run_dir / "snapshots") if selecting else None
+    sel_interval, eval_interval = int(cfg["select"]["interval"]), int(cfg["eval"]["interval"])
+    rollout_es = selecting and cfg["select"]["mode"] == "rollout" and cfg["select"]["early_stop"]
+
     def eval_fn(step: int) -> dict:
-        result, diag = utils.run_eval(policy, ds, cfg["eval"]["episodes"], cfg["eval"]["seed"])
-        record = {**utils.summarize(result), **diag}
-        if logger is not None:
-            for k in ("normalized_mean", "success_rate", "return_mean", *diag):
-                logger.log_scalar(f"eval/{k}", record[k], step=step)
-        log.info("step %d: normalized %.1f success %.2f %s", step, record["normalized_mean"], record["success_rate"], diag)
+        record = {}
+        last = step == cfg["optim"]["steps"]
+        if selecting and (step % sel_interval == 0 or last):
+            snapshots.save(step, policy)
+            if rollout_es:  # validation seeds, never the eval seeds
+                record["validation_normalized"] = utils.rollout_scores(policy, ds, cfg)
+        if eval_interval and (step % eval_interval == 0 or last):
+            result, diag = utils.run_eval(policy, ds, cfg["eval"]["episodes"], cfg["eval"]["seed"])
+            record.update(utils.summarize(result), **diag)
+            if logger is not None:
+                for k in ("normalized_mean", "success_rate", "return_mean", *diag):
+                    logger.log_scalar(f"eval/{k}", record[k], step=step)
+            log.info("step %d: normalized %.1f success %.2f %s", step, record["normalized_mean"],
+                     record["success_rate"], diag)
         return record
 
     # 3. training (nothing to train for 1-NN and VINN)
     history = []
     if loss is not None:
         rb = utils.make_replay_buffer(ds, cfg, cfg["method"], bank=bank, seed=cfg["seed"])
+        interval = math.gcd(eval_interval, sel_interval) if selecting else eval_interval
         history = utils.train_policy(
             policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
-            checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=cfg["eval"]["interval"],
+            checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=interval,
             log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=cfg,
         )
 
+    # 3b. selection: the stopping step, and for the variant its k and lambda (rollout or holdout, see select.mode)
+    selection = {}
+    if selecting:
+        val_scores = {r["step"]: r["validation_normalized"] for r in history if "validation_normalized" in r}
+        policy, selection = utils.select_policy(cfg["method"], policy, ds, cfg, cfg["seed"], snapshots, val_scores)
+
     # 4. final evaluation on the shared episode seeds
     result, diag = utils.run_eval(policy, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"])
-    final = {**utils.summarize(result), **diag, "history": history}
+    final = {**utils.summarize(result), **diag, "selection": selection, "history": history}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
         logger.log_scalar("final/normalized_mean", final["normalized_mean"], step=cfg["optim"]["steps"])

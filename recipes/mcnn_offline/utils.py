@@ -29,12 +29,14 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.objectives import BCLoss
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, MLPBCActor, NearestNeighborActor, VINNActor
+from torchrl_mcnn.actor import INPUT_NORMS, input_normalization
 from torchrl_mcnn.builders import build_memories
 from torchrl_mcnn.data import build_dataset, load_minari_tensordict
 from torchrl_mcnn.data.loading import load_minari_dataset
 from torchrl_mcnn.data.registry import DATASETS
 from torchrl_mcnn.envs import make_env
 from torchrl_mcnn.evaluation import EvalResult, evaluate
+from torchrl_mcnn.selection import SELECTION_MODES
 from torchrl_mcnn.tasks import TASKS, TaskSpec
 
 logger = logging.getLogger("mcnn_offline")
@@ -123,6 +125,25 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
         bad_cell = any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in cells or ())
         if cells is not None and (not isinstance(cells, (list, tuple)) or bad_cell):
             raise ValueError(f"Config key 'network.num_cells' must be a list of positive integers, got {cells!r}.")
+        norm = _get(cfg, "network.input_norm")
+        if norm is not None and norm not in INPUT_NORMS:
+            raise ValueError(f"Config key 'network.input_norm' is {norm!r}; use one of {', '.join(INPUT_NORMS)}.")
+    if method in SELECTED_METHODS and cfg.get("select") is not None:
+        mode = _get(cfg, "select.mode")
+        if mode not in SELECTION_MODES:
+            raise ValueError(f"Config key 'select.mode' is {mode!r}; use one of {', '.join(SELECTION_MODES)}.")
+        _check_int(cfg, "select.interval", minimum=1, what=" (steps between candidate stopping steps)")
+        if mode == "rollout":
+            _check_int(cfg, "select.val_episodes", minimum=1)
+        else:
+            _check_int(cfg, "select.folds", minimum=2, what=" (leave-episodes-out folds)")
+        if method == "mcnn_interp":
+            ks, lambdas = _get(cfg, "interp.ks"), _get(cfg, "interp.lambdas")
+            if not ks or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in ks):
+                raise ValueError(f"Config key 'interp.ks' must be a list of positive integers, got {ks!r}.")
+            if not lambdas or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                                  or x < 0 for x in lambdas):
+                raise ValueError(f"Config key 'interp.lambdas' must be a list of finite numbers >= 0, got {lambdas!r}.")
     _check_device(cfg.get("device", "cpu"))
 
 
@@ -437,31 +458,25 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
     mem = cfg["memory"]
     net = cfg["network"]
     cells = list(net.get("num_cells", [256, 256]))
-    if method in ("mlp_bc", "mlp_bc_oversample"):
-        loc, scale = obs.mean(0), obs.std(0, unbiased=False).clamp_min(1e-3)
-        actor = MLPBCActor(loc, scale, act.shape[-1], action_low=low, action_high=high, num_cells=cells)
+    if method in ("mlp_bc", "mlp_bc_oversample", "mcnn_interp"):
+        # mcnn_interp trains this MLP-BC network as a full policy; the memories join after selection (make_variant)
+        loc, scale, clip = input_normalization(obs, net.get("input_norm", "isotropic"))
+        actor = MLPBCActor(loc, scale, act.shape[-1], action_low=low, action_high=high, num_cells=cells,
+                           input_clip=clip)
         return actor, BCLoss(actor, loss_function="mse"), None
-    src = mem if method == "mcnn" else cfg["interp"]
     bank = build_memories(
-        obs, act, method=src["builder"], fraction=float(src["fraction"]), seed=seed,
+        obs, act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,
         distance_space=mem.get("distance_space", "normalized"),
     )
-    if method == "mcnn":
-        actor = MCNNActor(
-            bank, action_low=low, action_high=high, lamda=float(mem["lamda"]), lipschitz=float(mem["lipschitz"]),
-            squash=mem.get("squash", "hard"), num_cells=cells,
-        )
-        loss = MCNNLoss(
-            actor, beta_schedule=mem.get("beta_schedule", "official"), beta=float(mem.get("beta", 0.99)),
-            reuse_memory_keys=True,
-        )
-    else:  # mcnn_interp: the network is trained as a full policy; memories blend in at inference
-        interp = cfg["interp"]
-        actor = MCNNActor(
-            bank, action_low=low, action_high=high, lamda=float(interp["lamda"]), lipschitz=1.0, squash="tanh",
-            num_cells=cells,
-        )
-        loss = MCNNLoss(actor, train_on="network", beta_schedule="zero", reuse_memory_keys=True)
+    # the paper's setting, faithful to the official code: the network's input is the z-scored state
+    actor = MCNNActor(
+        bank, action_low=low, action_high=high, lamda=float(mem["lamda"]), lipschitz=float(mem["lipschitz"]),
+        squash=mem.get("squash", "hard"), num_cells=cells,
+    )
+    loss = MCNNLoss(
+        actor, beta_schedule=mem.get("beta_schedule", "official"), beta=float(mem.get("beta", 0.99)),
+        reuse_memory_keys=True,
+    )
     return actor, loss, bank
 
 
@@ -837,3 +852,198 @@ def summarize(result: EvalResult) -> dict[str, Any]:
         "episodes": result.episodes,
         "seeds": list(result.seeds),
     }
+
+
+# ----------------------------------------------------------------------------- the variant and model selection
+SELECTED_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp")  # methods whose stopping step can be selected
+NETWORK_ONLY = 1e9  # a lambda at which w = 0 except exactly at a memory: the network alone
+
+
+def make_variant(bc_actor: MLPBCActor, observations: torch.Tensor, actions: torch.Tensor, *, k: int, lamda: float,
+                 temperature: float = 1.0) -> MCNNActor:
+    """The variant (``mcnn_interp``): every given point is a memory, the MLP-BC network is the network part.
+
+    The memories are searched in the data's z-scored space (as 1-NN and VINN are); the network keeps
+    its own input normalization; ``k``/``lamda`` come from the selection. ``lamda = 0`` with ``k = 1``
+    is 1-NN, with ``k = 10`` VINN; ``lamda = 1e9`` is the MLP-BC policy (except at exact data points).
+    """
+    import copy
+
+    from torchrl_mcnn.memory_bank import MemoryBank
+
+    scaler, net, head = bc_actor.module
+    clip = float(scaler.clip) if torch.isfinite(scaler.clip) else None
+    bank = MemoryBank.from_tensors(observations, actions)
+    return MCNNActor(
+        bank, copy.deepcopy(net.module), action_low=head.action_scaler.low, action_high=head.action_scaler.high,
+        lamda=lamda, lipschitz=1.0, squash="tanh", k=min(int(k), bank.num_memories), kernel_temperature=temperature,
+        input_loc=scaler.loc, input_scale=scaler.scale, input_clip=clip,
+    )
+
+
+def variant_candidates(cfg: Mapping[str, Any]) -> list[tuple[int, float]]:
+    """The ``(k, lambda)`` grid of the variant, simplest first (ties in the selection go to the earlier one)."""
+    interp = cfg["interp"]
+    return [(int(k), float(lam)) for k in interp["ks"] for lam in interp["lambdas"]]
+
+
+class Snapshots:
+    """The policy's weights at each candidate stopping step, kept in memory or (with a folder) on disk.
+
+    On disk they are written weights-only and read with ``weights_only=True``, so a resumed run still
+    has the snapshots it took before it was stopped.
+    """
+
+    def __init__(self, folder: Path | None = None):
+        self.folder = folder
+        self._memory: dict[int, dict] = {}
+
+    def save(self, step: int, policy) -> None:
+        state = {k: v.detach().clone() for k, v in policy.state_dict().items() if isinstance(v, torch.Tensor)}
+        if self.folder is None:
+            self._memory[step] = state
+            return
+        self.folder.mkdir(parents=True, exist_ok=True)
+        tmp = self.folder / f"step{step}.tmp"
+        torch.save(state, tmp)
+        os.replace(tmp, self.folder / f"step{step}.pt")
+
+    def steps(self) -> list[int]:
+        if self.folder is None:
+            return sorted(self._memory)
+        if not self.folder.is_dir():
+            return []
+        return sorted(int(p.stem[4:]) for p in self.folder.glob("step*.pt"))
+
+    def load(self, step: int, policy) -> None:
+        state = self._memory[step] if self.folder is None else torch.load(
+            self.folder / f"step{step}.pt", weights_only=True
+        )
+        policy.load_state_dict(state, strict=False)
+
+
+def rollout_scores(policy, ds: Dataset, cfg: Mapping[str, Any], env=None) -> float:
+    """Mean normalized score on the *validation* episode seeds (``select.val_seed``), never the eval seeds."""
+    sel = cfg["select"]
+    result, _ = run_eval(policy, ds, int(sel["val_episodes"]), int(sel["val_seed"]), env=env, diagnostics=False)
+    norm = result.normalized
+    return float(np.mean(norm)) if norm is not None else float(result.mean_return)
+
+
+def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
+    """Validation-rollout score of every variant candidate around ``bc_actor``'s (current) network."""
+    table = {}
+    temperature = float(cfg["interp"]["temperature"])
+    env = make_env(ds.task)
+    try:
+        actors: dict[int, MCNNActor] = {}
+        for k, lam in variant_candidates(cfg):
+            if k not in actors:  # one actor per k; the lambdas only change blend.lamda
+                actors[k] = make_variant(bc_actor, ds.obs, ds.act, k=k, lamda=lam, temperature=temperature)
+            actors[k].blend.lamda = lam
+            table[candidate_key(k, lam)] = rollout_scores(actors[k], ds, cfg, env=env)
+    finally:
+        env.close()
+    return table
+
+
+def candidate_key(k: int, lamda: float, step: int | None = None) -> str:
+    """A JSON-friendly name of a candidate: ``"k=10,lamda=0.3"`` (``",step=4000"`` with a step)."""
+    return f"k={k},lamda={lamda:g}" + (f",step={step}" if step is not None else "")
+
+
+def parse_candidate(key: str) -> dict[str, float]:
+    out = dict(part.split("=") for part in key.split(","))
+    return {"k": int(out["k"]), "lamda": float(out["lamda"]), **({"step": int(out["step"])} if "step" in out else {})}
+
+
+def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False) -> dict[str, float]:
+    """Held-out action error of every (k, lambda, step) candidate, from leave-episodes-out folds.
+
+    For each fold the MLP-BC network is trained on the other episodes (same settings as the real run);
+    at every ``select.interval`` steps each variant candidate, with the other episodes' points as
+    memories, is scored by its mean squared action error (normalized units) on the held-out episodes.
+    The fold errors are averaged, weighted by the number of held-out rows. No rollout is run and no
+    evaluation or validation seed is read.
+    """
+    from torchrl_mcnn.selection import leave_episodes_out, variant_action_errors
+
+    sel = cfg["select"]
+    episodes = ds.data["episode"]
+    folds = leave_episodes_out(episodes, int(sel["folds"]), seed=seed)
+    ks = sorted({k for k, _ in variant_candidates(cfg)})
+    lambdas = list(dict.fromkeys(lam for _, lam in variant_candidates(cfg)))
+    total: dict[str, float] = {}
+    weight_sum = 0
+    for f, (train, held) in enumerate(folds):
+        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+        policy, loss, _ = make_policy("mlp_bc", sub, cfg, seed=seed * 100 + f)
+        rb = make_replay_buffer(sub, cfg, "mlp_bc", seed=seed)
+        held_obs, held_act = ds.obs[held], ds.act[held]
+        n_held = int(held.sum())
+
+        def fold_errors(step: int, policy=policy, sub=sub, held_obs=held_obs, held_act=held_act, n_held=n_held) -> dict:
+            base = make_variant(policy, sub.obs, sub.act, k=1, lamda=0.0, temperature=float(cfg["interp"]["temperature"]))
+            # lamda 1e9 with k = 1 is the network alone (held-out points are not memories): MLP-BC's own error
+            errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=sorted({1, *ks}),
+                                         lambdas=list(dict.fromkeys([*lambdas, NETWORK_ONLY])))
+            for (k, lam), e in errs.items():
+                key = candidate_key(k, lam, step)
+                total[key] = total.get(key, 0.0) + e * n_held
+            return {}
+
+        train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
+                     eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False)
+        weight_sum += n_held
+        logger.info("holdout fold %d/%d: %d held-out rows from %d episodes", f + 1, len(folds), n_held,
+                    int(episodes[held].unique().numel()))
+    return {key: v / weight_sum for key, v in total.items()}
+
+
+def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any], seed: int,
+                  snapshots: Snapshots, val_scores: Mapping[int, float]) -> tuple[Any, dict[str, Any]]:
+    """After training: the stopping step (``select.early_stop``) and, for ``mcnn_interp``, ``k`` and ``lambda``.
+
+    ``select.mode`` says from what: ``"rollout"``, validation episodes in the simulator (seeds
+    ``select.val_seed + i``, disjoint from ``eval.seed``; ``val_scores`` holds the MLP-BC network's score
+    at each snapshot step); ``"holdout"``, held-out demonstration episodes (:func:`holdout_table`), no
+    simulator at all. Returns the policy to evaluate and what was chosen (with the evidence).
+    """
+    from torchrl_mcnn.selection import choose_candidate
+
+    sel = cfg["select"]
+    mode = sel["mode"]
+    steps = snapshots.steps()
+    last = int(cfg["optim"]["steps"])
+    info: dict[str, Any] = {"select": mode}
+    early = bool(sel["early_stop"]) and bool(steps)
+    if mode == "holdout":
+        table = holdout_table(ds, cfg, seed)
+        info["holdout_errors"] = table
+        grid = steps if early else [last]
+        if method == "mcnn_interp":
+            scores = {candidate_key(k, lam, st): table[candidate_key(k, lam, st)]
+                      for st in grid for k, lam in variant_candidates(cfg)}
+            chosen = parse_candidate(choose_candidate(scores, higher_is_better=False))
+        else:
+            scores = {st: table[candidate_key(1, NETWORK_ONLY, st)] for st in grid}
+            chosen = {"step": choose_candidate(scores, higher_is_better=False)}
+    elif mode == "rollout":
+        chosen = {"step": choose_candidate({st: val_scores[st] for st in steps}, higher_is_better=True)
+                  if early else last}
+        info["validation_bc"] = {str(k): v for k, v in val_scores.items()}
+    else:
+        raise ValueError(f"Unknown select.mode {mode!r}; use one of {SELECTION_MODES}.")
+    if chosen["step"] in steps:
+        snapshots.load(chosen["step"], policy)
+    if method == "mcnn_interp":
+        if mode == "rollout":
+            table = rollout_variant_table(policy, ds, cfg)
+            info["validation_variant"] = table
+            chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
+        policy = make_variant(policy, ds.obs, ds.act, k=chosen["k"], lamda=chosen["lamda"],
+                              temperature=float(cfg["interp"]["temperature"]))
+    info["chosen"] = chosen
+    logger.info("selection (%s): %s", mode, chosen)
+    return policy, info
+

@@ -1,0 +1,141 @@
+"""Issue 9: the recipe's variant (mcnn_interp) and early stopping, chosen by rollout or by held-out episodes."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "mcnn_offline"
+sys.path.insert(0, str(RECIPE))
+import train  # noqa: E402
+import utils  # noqa: E402
+
+
+def _cfg(tmp_path, **over):
+    cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.update(
+        task="door-human", run_dir=str(tmp_path / "run"), progress=False, num_episodes=4,
+        optim={"lr": 3e-4, "batch_size": 64, "steps": 60},
+        eval={"interval": 0, "episodes": 1, "seed": 1000, "final_episodes": 2},
+        checkpoint={"interval": 0, "resume": False},
+        logger={"backend": "", "exp_name": "t"},
+    )
+    cfg["select"].update(interval=30, val_episodes=1, folds=2)
+    cfg["interp"].update(ks=[1, 3], lambdas=[0.0, 1.0, 1e9])
+    for k, v in over.items():
+        cfg[k] = v
+    return cfg
+
+
+@pytest.mark.parametrize("mode", ["rollout", "holdout"])
+def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatch):
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"]["mode"] = mode
+    seen_seeds = []
+    real_run_eval = utils.run_eval
+
+    def spy(policy, ds, episodes, seed, env=None, diagnostics=True):
+        seen_seeds.append(seed)
+        return real_run_eval(policy, ds, episodes, seed, env=env, diagnostics=diagnostics)
+
+    monkeypatch.setattr(utils, "run_eval", spy)
+    final = train.run(cfg)
+    sel = final["selection"]
+    assert sel["select"] == mode and set(sel["chosen"]) == {"step", "k", "lamda"}
+    assert sel["chosen"]["step"] in (30, 60) and sel["chosen"]["k"] in (1, 3)
+    if mode == "holdout":
+        # no rollout before the final evaluation: the only seeds run are the final eval's
+        assert set(seen_seeds) == {1000}
+        errors = sel["holdout_errors"]
+        assert len(errors) == 2 * 2 * 3  # steps x ks x lambdas (lambda 1e9 at k = 1 is also MLP-BC's own error)
+        chosen = utils.candidate_key(sel["chosen"]["k"], sel["chosen"]["lamda"], sel["chosen"]["step"])
+        assert errors[chosen] == min(errors.values())
+    else:
+        # validation seeds (50000, ...) for the choices, eval seeds (1000, ...) only for the final score
+        assert set(seen_seeds) == {50_000, 1000} and seen_seeds[-1] == 1000
+        assert set(sel["validation_variant"]) == {utils.candidate_key(k, lam) for k in (1, 3) for lam in (0, 1, 1e9)}
+    saved = json.loads((tmp_path / "run" / "final.json").read_text())
+    assert saved["selection"]["chosen"] == sel["chosen"]
+
+
+def test_holdout_never_reads_heldout_rollouts_or_eval_seeds(datasets_path, tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["select"]["mode"] = "holdout"
+    ds = utils.make_dataset(cfg)
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("holdout selection ran a rollout")
+
+    monkeypatch.setattr(utils, "run_eval", no_rollouts)
+    monkeypatch.setattr(utils, "evaluate", no_rollouts)
+    table = utils.holdout_table(ds, cfg, seed=0)
+    assert all(v >= 0 for v in table.values())
+
+
+def test_early_stopped_bc_restores_the_chosen_snapshot(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    ds = utils.make_dataset(cfg)
+    policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=0)
+    snaps = utils.Snapshots(tmp_path / "snaps")
+    rb = utils.make_replay_buffer(ds, cfg, "mlp_bc")
+
+    def snap(step):
+        snaps.save(step, policy)
+        return {}
+
+    utils.train_policy(policy, loss, rb, steps=60, lr=3e-4, eval_fn=snap, eval_interval=30, progress=False,
+                       resume=False)
+    at30 = torch.load(tmp_path / "snaps" / "step30.pt", weights_only=True)
+    chosen, info = utils.select_policy("mlp_bc", policy, ds, cfg, 0, snaps, {30: 5.0, 60: 1.0})
+    assert info["chosen"] == {"step": 30}
+    assert all(torch.equal(chosen.state_dict()[k], v) for k, v in at30.items())
+
+
+def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
+    from torchrl_mcnn import NearestNeighborActor, VINNActor
+
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    ds = utils.make_dataset(cfg)
+    bc, _, _ = utils.make_policy("mlp_bc", ds, cfg, seed=0)
+    q = TensorDict({"observation": ds.obs[::50] + 0.01}, [ds.obs[::50].shape[0]])
+    one = utils.make_variant(bc, ds.obs, ds.act, k=1, lamda=0.0)
+    torch.testing.assert_close(one(q.clone())["action"], NearestNeighborActor(ds.obs, ds.act)(q.clone())["action"])
+    ten = utils.make_variant(bc, ds.obs, ds.act, k=10, lamda=0.0)
+    torch.testing.assert_close(ten(q.clone())["action"], VINNActor(ds.obs, ds.act, k=10)(q.clone())["action"],
+                               rtol=0, atol=1e-6)
+    net = utils.make_variant(bc, ds.obs, ds.act, k=1, lamda=1e9)
+    torch.testing.assert_close(net(q.clone())["action"], bc(q.clone())["action"], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("select.mode", "oracle", "select.mode' is 'oracle'"),
+        ("select.folds", 1, "select.folds"),
+        ("interp.ks", [0], "interp.ks"),
+        ("interp.lambdas", [float("nan")], "interp.lambdas"),
+        ("network.input_norm", "pca", "network.input_norm' is 'pca'"),
+    ],
+)
+def test_selection_config_errors(tmp_path, key, value, message):
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    if key == "select.folds":
+        cfg["select"]["mode"] = "holdout"
+    section, name = key.split(".")
+    cfg[section][name] = value
+    with pytest.raises(ValueError, match=message):
+        utils.validate_config(cfg)
+
+
+def test_too_few_episodes_to_hold_out(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, method="mcnn_interp", num_episodes=1)
+    cfg["select"]["mode"] = "holdout"
+    with pytest.raises(ValueError, match="holding episodes out needs at least 2"):
+        train.run(cfg)
