@@ -61,6 +61,13 @@ def _cells(grid: str, quick: bool) -> list[dict]:
         return [{"task": "door-expert", "num_episodes": 10}]
     if grid == "early_stop":
         return [c for c in _cells("main", False) if not c["task"].startswith("pointmaze")]
+    if grid == "select":  # the few-demo cells first: a partial run covers what matters most
+        first = [("door-expert", 10), ("door-expert", 5), ("pen-expert", 10), ("pen-expert", 5), ("door-human", None),
+                 ("door-expert", 25), ("pen-expert", 25), ("door-expert", 100), ("pen-expert", 100)]
+        cells = [{"task": t, "num_episodes": n} for t, n in first]
+        for n in MAZE_SIZES:
+            cells += [{"task": task, "num_steps": n} for task in ("pointmaze-umaze", "pointmaze-medium")]
+        return cells
     # ordered so that a partial run covers the regime the paper highlights (few demos) first
     cells = []
     for task in ("door-expert", "pen-expert"):
@@ -111,11 +118,31 @@ def _set(cfg: dict, dotted: str, value) -> None:
     node[last] = value
 
 
+def _custom_cells(args) -> list[dict] | None:
+    """Cells from the command line (``--tasks`` with ``--num-episodes`` or ``--num-steps``), for any task or Minari id."""
+    if not args.tasks:
+        return None
+    if args.num_episodes and args.num_steps:
+        raise SystemExit("pass --num-episodes or --num-steps, not both")
+    cells = []
+    for task in args.tasks:
+        if args.num_steps:
+            cells += [{"task": task, "num_steps": n} for n in args.num_steps]
+        else:
+            cells += [{"task": task, "num_episodes": n} for n in (args.num_episodes or [None])]
+    return cells
+
+
 def _jobs(args) -> list[dict]:
     jobs = []
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
-        for cell in _cells(grid, args.quick):
+        for cell in _custom_cells(args) or _cells(grid, args.quick):
+            if grid == "select":  # one job per cell: its seeds are pooled for the choice of k, lambda and step
+                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+                jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
+                                 episodes=episodes, overrides={}))
+                continue
             if grid == "ablations":
                 for table, label, over in _ablation_configs():
                     method = over.get("method", "mcnn")
@@ -178,18 +205,103 @@ def _dataset(cfg):
 
 
 def _interp_from_bc(bc_actor, ds, lamda: float):
-    """The variant: every dataset point is a memory, the trained MLP-BC network is the network part.
+    """The variant at k = 1 (the recipe's ``make_variant``): only ``actor.blend.lamda`` differs between candidates."""
+    import utils
 
-    Only ``actor.blend.lamda`` differs between lambda candidates, so callers set it on one actor.
+    return utils.make_variant(bc_actor, ds.obs, ds.act, k=1, lamda=lamda)
+
+
+def _select_cfg(job: dict) -> dict:
+    cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
+    cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
+               num_steps=job["cell"].get("num_steps"), method="mcnn_interp")
+    cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED)
+    for k, v in job["overrides"].items():
+        _set(cfg, k, v)
+    return cfg
+
+
+def run_select_cell(job: dict) -> list[dict]:
+    """The ``select`` grid: one cell, every seed; k, lambda (and the step) chosen once per cell from pooled evidence.
+
+    Per seed: MLP-BC (the recipe's default input normalization) is trained with snapshots every
+    ``select.interval`` steps, each scored on the validation seeds. Rollout selection: the best
+    snapshot (``mlp_bc_es``), then every (k, lambda) variant on the validation seeds around it.
+    Holdout selection: leave-episodes-out folds, held-out action error of every (k, lambda, step),
+    no rollout. The tables are averaged over the seeds and one choice is made per cell and mode;
+    every seed is then evaluated with it on the eval seeds.
     """
-    from torchrl_mcnn import MCNNActor
-    from torchrl_mcnn.memory_bank import MemoryBank
+    import torch
+    import utils
 
-    low, high = bc_actor.module[2].action_scaler.low, bc_actor.module[2].action_scaler.high
-    bank = MemoryBank.from_tensors(ds.obs, ds.act, loc=bc_actor.module[0].loc, scale=bc_actor.module[0].scale)
-    actor = MCNNActor(bank, action_low=low, action_high=high, lamda=lamda, squash="tanh", num_cells=[256, 256])
-    actor.backbone.load_state_dict(bc_actor.module[1].state_dict())
-    return actor
+    from torchrl_mcnn.selection import choose_candidate
+
+    torch.set_num_threads(1)
+    cfg = _select_cfg(job)
+    ds = _dataset(cfg)
+    per_seed = {}
+    for seed in job["seeds"]:
+        t0 = time.perf_counter()
+        cfg["seed"] = seed
+        policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=seed)
+        rb = utils.make_replay_buffer(ds, cfg, "mlp_bc", seed=seed)
+        snaps, val = utils.Snapshots(None), {}
+
+        def snap(step, policy=policy, snaps=snaps, val=val):
+            snaps.save(step, policy)
+            val[step] = utils.rollout_scores(policy, ds, cfg)
+            return {"validation_normalized": val[step]}
+
+        history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
+                                     eval_fn=snap, eval_interval=int(cfg["select"]["interval"]), resume=False)
+        es_step = choose_candidate(val, higher_is_better=True)
+        snaps.load(es_step, policy)
+        variant_val = utils.rollout_variant_table(policy, ds, cfg)
+        holdout = utils.holdout_table(ds, cfg, seed)
+        per_seed[seed] = dict(policy=policy, snaps=snaps, val=val, es_step=es_step, variant_val=variant_val,
+                              holdout=holdout, history=history, seconds=time.perf_counter() - t0)
+    seeds = job["seeds"]
+    pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds])) for c in per_seed[seeds[0]]["variant_val"]}
+    rollout_choice = utils.parse_candidate(choose_candidate(pooled_val, higher_is_better=True))
+    steps = per_seed[seeds[0]]["snaps"].steps()
+    cands = [utils.candidate_key(k, lam, st) for st in steps for k, lam in utils.variant_candidates(cfg)]
+    pooled_hold = {c: float(np.mean([per_seed[s]["holdout"][c] for s in seeds])) for c in cands}
+    holdout_choice = utils.parse_candidate(choose_candidate(pooled_hold, higher_is_better=False))
+    bc_hold = {st: float(np.mean([per_seed[s]["holdout"][utils.candidate_key(1, utils.NETWORK_ONLY, st)]
+                                  for s in seeds])) for st in steps}
+    bc_hold_step = choose_candidate(bc_hold, higher_is_better=False)
+    rows = []
+    temperature = float(cfg["interp"]["temperature"])
+    for seed in seeds:
+        d = per_seed[seed]
+        t1 = time.perf_counter()
+        policy, snaps = d["policy"], d["snaps"]
+        base = {"grid": job["grid"], "cell": job["cell"], "seed": seed, "episodes": job["episodes"], "steps": job["steps"],
+                "n_train": int(ds.obs.shape[0]), "n_episodes_data": ds.num_episodes,
+                "input_norm": cfg["network"]["input_norm"], "select_interval": int(cfg["select"]["interval"])}
+
+        def emit(method, actor, base=base, seed=seed, d=d, t1=t1, **extra):
+            r, diag = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
+            rows.append({**base, "key": job["key"] + f"+{method}+seed{seed}", "job_key": job["key"], "method": method,
+                         **utils.summarize(r),
+                         **diag, **extra, "seconds": d["seconds"] / 5 + time.perf_counter() - t1})
+
+        snaps.load(job["steps"], policy)
+        emit("mlp_bc", policy, history=d["history"])
+        snaps.load(d["es_step"], policy)
+        emit("mlp_bc_es", policy, best_step=d["es_step"], validation_bc={str(k): v for k, v in d["val"].items()})
+        emit("mcnn_interp_rollout", utils.make_variant(policy, ds.obs, ds.act, k=rollout_choice["k"],
+                                                       lamda=rollout_choice["lamda"], temperature=temperature),
+             best_step=d["es_step"], chosen=rollout_choice, validation_variant=d["variant_val"],
+             pooled_validation=pooled_val)
+        snaps.load(bc_hold_step, policy)
+        emit("mlp_bc_es_holdout", policy, best_step=bc_hold_step)
+        snaps.load(holdout_choice["step"], policy)
+        emit("mcnn_interp_holdout", utils.make_variant(policy, ds.obs, ds.act, k=holdout_choice["k"],
+                                                       lamda=holdout_choice["lamda"], temperature=temperature),
+             best_step=holdout_choice["step"], chosen=holdout_choice,
+             holdout_errors_best={c: pooled_hold[c] for c in sorted(pooled_hold, key=pooled_hold.get)[:10]})
+    return rows
 
 
 def run_job(job: dict) -> list[dict]:
@@ -611,7 +723,13 @@ def _prebuild(jobs) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "all"], default="main")
+    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "all"], default="main")
+    p.add_argument("--tasks", nargs="+", default=None,
+                   help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
+    p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")
+    p.add_argument("--num-steps", type=int, nargs="+", default=None, help="with --tasks: transition counts")
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="write the cache (grid.jsonl) and the report (results.md, plots) in this folder")
     p.add_argument("--quick", action="store_true", help="a small grid: 3 cells, 1 seed, 2000 steps, 10 episodes")
     p.add_argument("--steps", type=int, default=10_000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -626,6 +744,9 @@ def main(argv=None) -> None:
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--limit", type=int, default=None, help="run at most this many new jobs")
     args = p.parse_args(argv)
+    if args.out_dir is not None:
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+        args.cache, args.out = args.out_dir / "grid.jsonl", args.out_dir / "results.md"
     if args.quick:
         args.steps, args.seeds, args.adroit_episodes, args.maze_episodes, args.val_episodes = 2000, [0], 10, 10, 5
         args.cache = args.cache.with_name("grid_quick.jsonl")
@@ -636,7 +757,7 @@ def main(argv=None) -> None:
     args.cache.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in args.cache.read_text().splitlines()] if args.cache.exists() else []
     if not args.report_only:
-        done = {r["key"] for r in rows}
+        done = {r.get("job_key", r["key"]) for r in rows}
         todo = [j for j in _jobs(args) if j["key"] not in done]
         if args.limit is not None:
             todo = todo[: args.limit]
@@ -646,7 +767,7 @@ def main(argv=None) -> None:
 
         ctx = mp.get_context("fork")
         with ctx.Pool(args.workers) if args.workers > 1 else _Serial() as pool, open(args.cache, "a") as f:
-            for new in tqdm(pool.imap_unordered(run_job, todo), total=len(todo), desc="jobs"):
+            for new in tqdm(pool.imap_unordered(_run, todo), total=len(todo), desc="jobs"):
                 new = [{**r, "table": t, "label": lab} for r in new
                        for t, lab in (r.pop("aliases", None) or [(r.get("table"), r.get("label"))])]
                 for r in new:
@@ -656,6 +777,10 @@ def main(argv=None) -> None:
                     log.info("%s %s seed %s: %.1f (%.0fs)", " ".join(_cell_name(r["cell"])), r["method"], r["seed"],
                              r["normalized_mean"], r["seconds"])
     write_report(rows, args.out, command, args)
+
+
+def _run(job: dict) -> list[dict]:
+    return run_select_cell(job) if job["grid"] == "select" else run_job(job)
 
 
 class _Serial:
