@@ -492,6 +492,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
     lines += ["", *_targets(cells, summary, by), ""]
+    sel_rows = [r for r in rows if r["grid"] == "select"]
+    if sel_rows:
+        lines += _select_section(sel_rows, by)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
         lines += _early_stop_section(es, summary)
@@ -534,6 +537,125 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     out.write_text("\n".join(lines) + "\n")
     _plots(cells, summary, main, out.parent)
     log.info("wrote %s", out)
+
+
+SELECT_LABEL = {
+    "mlp_bc": "MLP-BC (input: isotropic, last step)",
+    "mlp_bc_es": "MLP-BC, early-stopped (rollout)",
+    "mlp_bc_es_holdout": "MLP-BC, early-stopped (holdout)",
+    "mcnn_interp_rollout": "**MCNN k-NN variant (rollout selection)**",
+    "mcnn_interp_holdout": "MCNN k-NN variant (holdout selection)",
+}
+
+
+def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
+    """Mean and standard error of the per-episode difference a - b, paired by training seed and eval episode.
+
+    A baseline with one row (1-NN, VINN: nothing is trained) is paired with every seed of ``a``.
+    """
+    bs = {r["seed"]: r["normalized_per_episode"] for r in b}
+    diffs = []
+    for r in a:
+        other = bs.get(r["seed"], bs[next(iter(bs))] if len(bs) == 1 else None)
+        if other is None:
+            continue
+        n = min(len(other), len(r["normalized_per_episode"]))
+        diffs += [x - y for x, y in zip(r["normalized_per_episode"][:n], other[:n], strict=True)]
+    arr = np.asarray(diffs, dtype=float)
+    if arr.size < 2:
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
+
+
+def _select_section(sel: list[dict], main_by: dict) -> list[str]:
+    """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline."""
+    cells = []
+    for r in sel:
+        c = json.dumps(r["cell"], sort_keys=True)
+        if c not in cells:
+            cells.append(c)
+    by = {}
+    for r in sel:
+        by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
+    missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
+    first = sel[0]
+    lines = ["## Best in every cell: the k-NN variant, rollout or holdout selection (select grid)", "",
+             "Command: `python recipes/benchmark.py --grid select --workers 2` (one job per cell, its 3 training seeds "
+             "pooled). Per seed, MLP-BC is trained with the recipe's default input normalization "
+             f"(`network.input_norm={first.get('input_norm')}`) and a snapshot every {first.get('select_interval')} steps. "
+             "The variant is that network with every dataset point as a memory, searched in z-scored space, and the "
+             "k-nearest-memory term (k in {1, 10}: `a_m = sum softmax(-d) a_i`, `w = sum softmax(-d) exp(-lambda d_i)`; "
+             f"lambda in {INTERP_LAMBDAS}). **Rollout selection**: the snapshot with the best validation score "
+             f"(validation seeds from {VAL_SEED}), then the (k, lambda) with the best validation score pooled over the 3 "
+             "seeds. **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
+             "step) scored by its held-out action error, pooled over folds and seeds. One choice per cell and mode; each "
+             f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
+             "main grid's (same data, same eval seeds).", "",
+             f"Cells done: **{len(cells)} of {len(planned)}**." + (f" Not run yet: {', '.join(missing)}." if missing else ""),
+             "", "| task | data | method | score ± se | per-seed means | success | chosen (k, lambda, step) |",
+             "|---|---|---|---|---|---|---|"]
+    results = {}
+    for c in cells:
+        task, size = _cell_name(json.loads(c))
+        entries = [("nn1", "1-NN", main_by.get((c, "nn1"))), ("vinn", "VINN (k = 10)", main_by.get((c, "vinn"))),
+                   ("mlp_bc_z", "MLP-BC (old: z-scored input, last step)", main_by.get((c, "mlp_bc")))]
+        entries += [(m, SELECT_LABEL[m], by.get((c, m))) for m in SELECT_LABEL]
+        for key, label, rs in entries:
+            if not rs:
+                continue
+            st = _stats(rs)
+            results[(c, key)] = (st, rs)
+            chosen = ""
+            if rs[0].get("chosen"):
+                ch = rs[0]["chosen"]
+                chosen = f"k={ch['k']}, lambda={ch['lamda']:g}, step {', '.join(str(r.get('best_step')) for r in rs)}"
+            elif rs[0].get("best_step") is not None:
+                chosen = "step " + ", ".join(str(r.get("best_step")) for r in rs)
+            seeds = ", ".join(_fmt(x) for x in st["per_seed"]) if len(st["per_seed"]) > 1 else "–"
+            lines.append(f"| {task} | {size} | {label} | {_fmt(st['mean'])} ± {_fmt(st['se'])} | {seeds} | "
+                         f"{_fmt(100 * st['success'], 0)}% | {chosen} |")
+    lines += ["", "### Targets (reported whichever way they fall)", ""]
+    de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
+    if (de10, "mlp_bc") in results:
+        v = results[(de10, "mlp_bc")][0]["mean"]
+        lines.append(f"- Default MLP-BC at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's d3rlpy BC): "
+                     f"{'met' if v >= 103 else 'missed'}.")
+    base_keys = ("nn1", "vinn", "mlp_bc", "mlp_bc_es")
+    for mode in ("rollout", "holdout"):
+        m = f"mcnn_interp_{mode}"
+        at_least, above, misses = 0, 0, []
+        n = 0
+        for c in cells:
+            if (c, m) not in results or not all((c, b) in results for b in base_keys):
+                continue
+            n += 1
+            best_b = max(base_keys, key=lambda b: results[(c, b)][0]["mean"])
+            diff, se = _paired(results[(c, m)][1], results[(c, best_b)][1])
+            if results[(c, m)][0]["mean"] >= results[(c, best_b)][0]["mean"] - TOL:
+                at_least += 1
+            else:
+                misses.append(f"{' '.join(_cell_name(json.loads(c)))} ({_fmt(diff)} ± {_fmt(se)} against "
+                              f"{best_b})")
+            if all(_paired(results[(c, m)][1], results[(c, b)][1])[0]
+                   > _paired(results[(c, m)][1], results[(c, b)][1])[1] for b in base_keys):
+                above += 1
+        lines.append(f"- Variant ({mode} selection) >= max(1-NN, VINN, MLP-BC, early-stopped MLP-BC) in **{at_least} of "
+                     f"{n}** cells (target: every cell); above all four by more than one paired standard error in "
+                     f"**{above}** (target: at least 3)." + (f" Misses: {'; '.join(misses)}." if misses else ""))
+    dh = json.dumps({"task": "door-human", "num_episodes": None}, sort_keys=True)
+    for mode in ("rollout", "holdout"):
+        if (dh, f"mcnn_interp_{mode}") in results:
+            v = results[(dh, f"mcnn_interp_{mode}")][0]["mean"]
+            lines.append(f"- door-human, variant ({mode}): **{_fmt(v)}** (target >= 15, IBC's published figure): "
+                         f"{'met' if v >= 15 else 'missed'}.")
+    gaps = [results[(c, "mcnn_interp_rollout")][0]["mean"] - results[(c, "mcnn_interp_holdout")][0]["mean"]
+            for c in cells if (c, "mcnn_interp_rollout") in results and (c, "mcnn_interp_holdout") in results]
+    if gaps:
+        lines.append(f"- Holdout against rollout selection: mean gap (rollout - holdout) **{_fmt(float(np.mean(gaps)))}** "
+                     f"points over {len(gaps)} cells (target: within 2).")
+    lines.append("")
+    return lines
 
 
 def _targets(cells, summary, by) -> list[str]:
