@@ -95,6 +95,31 @@ def main(argv=None) -> None:
                              f"(p99 |z| max over dims {row['visited_z_p99_max_dim']:.1f}, {row['seconds']:.0f}s)\n")
             sys.stdout.flush()
     env.close()
+    dims = dimension_report(td)
+    args.out.with_name("input_norm_dims.json").write_text(json.dumps(dims, indent=1))
+    sys.stdout.write(f"lowest-std dims (std, between-episode share of variance): {dims['lowest_std'][:6]}\n")
+
+
+def dimension_report(td) -> dict:
+    """Per observation dimension: the standard deviation and how much of its variance is between episodes.
+
+    A dimension with a high between-episode share would let a z-scored network identify the episode
+    (a shortcut); one with a tiny standard deviation is amplified most by z-scoring.
+    """
+    obs, ep = td["observation"], td["episode"]
+    std = obs.std(0, unbiased=False)
+    ids = ep.unique()
+    between = torch.stack([obs[ep == e].mean(0) for e in ids]).var(0, unbiased=False)
+    within = torch.stack([obs[ep == e].var(0, unbiased=False) for e in ids]).mean(0)
+    share = between / (between + within).clamp_min(1e-12)
+    order = std.argsort().tolist()
+    return {
+        "std": std.tolist(),
+        "between_episode_share": share.tolist(),
+        "lowest_std": [(i, round(float(std[i]), 4), round(float(share[i]), 3)) for i in order],
+        "max_over_min_std": float(std.max() / std.min()),
+        "dims_with_between_share_over_0.9": (share > 0.9).nonzero().flatten().tolist(),
+    }
 
 
 if __name__ == "__main__":
