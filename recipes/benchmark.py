@@ -141,7 +141,7 @@ def _jobs(args) -> list[dict]:
             if grid == "select":  # one job per cell: its seeds are pooled for the choice of k, lambda and step
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
-                                 episodes=episodes, overrides={}))
+                                 episodes=episodes, overrides={}, select_interval=args.select_interval))
                 continue
             if grid == "ablations":
                 for table, label, over in _ablation_configs():
@@ -215,7 +215,7 @@ def _select_cfg(job: dict) -> dict:
     cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
     cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
                num_steps=job["cell"].get("num_steps"), method="mcnn_interp")
-    cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED)
+    cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED, interval=job["select_interval"])
     for k, v in job["overrides"].items():
         _set(cfg, k, v)
     return cfg
@@ -857,7 +857,9 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--adroit-episodes", type=int, default=100)
     p.add_argument("--maze-episodes", type=int, default=50)
-    p.add_argument("--val-episodes", type=int, default=20)
+    p.add_argument("--val-episodes", type=int, default=20,
+                   help="validation episodes per candidate (select grid: per seed, pooled over the seeds)")
+    p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
     p.add_argument("--ablation-seeds", type=int, default=2)
     p.add_argument("--ablation-episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)

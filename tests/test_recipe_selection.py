@@ -56,11 +56,14 @@ def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatc
         errors = sel["holdout_errors"]
         assert len(errors) == 2 * 2 * 3  # steps x ks x lambdas (lambda 1e9 at k = 1 is also MLP-BC's own error)
         chosen = utils.candidate_key(sel["chosen"]["k"], sel["chosen"]["lamda"], sel["chosen"]["step"])
-        assert errors[chosen] == min(errors.values())
+        candidates = [utils.candidate_key(k, lam, st) for st in (30, 60) for k, lam in utils.variant_candidates(cfg)]
+        assert errors[chosen] == min(errors[c] for c in candidates)
     else:
         # validation seeds (50000, ...) for the choices, eval seeds (1000, ...) only for the final score
         assert set(seen_seeds) == {50_000, 1000} and seen_seeds[-1] == 1000
-        assert set(sel["validation_variant"]) == {utils.candidate_key(k, lam) for k in (1, 3) for lam in (0, 1, 1e9)}
+        # lamda 1e9 turns the memory term off whatever k is: one such candidate, not one per k
+        assert set(sel["validation_variant"]) == {utils.candidate_key(k, lam) for k in (1, 3) for lam in (0, 1)} | {
+            utils.candidate_key(1, 1e9)}
     saved = json.loads((tmp_path / "run" / "final.json").read_text())
     assert saved["selection"]["chosen"] == sel["chosen"]
 

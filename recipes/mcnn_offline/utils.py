@@ -884,7 +884,14 @@ def make_variant(bc_actor: MLPBCActor, observations: torch.Tensor, actions: torc
 def variant_candidates(cfg: Mapping[str, Any]) -> list[tuple[int, float]]:
     """The ``(k, lambda)`` grid of the variant, simplest first (ties in the selection go to the earlier one)."""
     interp = cfg["interp"]
-    return [(int(k), float(lam)) for k in interp["ks"] for lam in interp["lambdas"]]
+    out = []
+    for k in interp["ks"]:
+        for lam in interp["lambdas"]:
+            # at lamda >= 1e9 the memory term is off whatever k is: keep one such candidate (the first k)
+            if float(lam) >= NETWORK_ONLY and any(c[1] >= NETWORK_ONLY for c in out):
+                continue
+            out.append((int(k), float(lam)))
+    return out
 
 
 class Snapshots:
