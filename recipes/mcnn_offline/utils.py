@@ -521,11 +521,10 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
     if obs.shape[0] > sample:
         idx = torch.randperm(obs.shape[0], generator=torch.Generator().manual_seed(0))[:sample]
         obs = obs[idx]
-    with torch.no_grad():
-        match = policy.memory_bank.lookup(obs)
-        w_train = torch.exp(-policy.blend.lamda * match.distance)
-        raw = policy.backbone(policy.observation_scaler(TensorDict({"observation": obs}, [obs.shape[0]])))
-        raw = raw.get(policy.blend.in_keys[2])
+    with torch.no_grad():  # the actor itself, so the figures are the blend's own (any k, any lambda)
+        out = policy(TensorDict({"observation": obs}, [obs.shape[0]]))
+        w_train = out.get(policy.blend.out_keys[1])
+        raw = out.get(policy.blend.in_keys[2])
     out["w_train_mean"] = float(w_train.mean())
     # the hard clip's dead zone: outputs beyond +-1 get no gradient once beta = 0
     out["raw_beyond_clip_train"] = float((raw.abs() > 1).float().mean())
