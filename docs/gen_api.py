@@ -12,6 +12,7 @@ from pathlib import Path
 MODULES = [
     "torchrl_mcnn.functional",
     "torchrl_mcnn.memory_bank",
+    "torchrl_mcnn.search",
     "torchrl_mcnn.builders",
     "torchrl_mcnn.actor",
     "torchrl_mcnn.transform",
@@ -26,6 +27,7 @@ MODULES = [
     "torchrl_mcnn.data.mjrl_policy",
     "torchrl_mcnn.envs",
     "torchrl_mcnn.evaluation",
+    "torchrl_mcnn.selection",
     "torchrl_mcnn.rendering",
 ]
 

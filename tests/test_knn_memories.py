@@ -193,3 +193,36 @@ def test_variant_action_errors_match_the_actor(data):
         assert err == pytest.approx(float((pred - held_act).pow(2).mean()), rel=1e-4, abs=1e-7)
     assert choose_candidate(errors, higher_is_better=False) == min(errors, key=errors.get)
     assert choose_candidate({"a": 1.0, "b": 1.0}, higher_is_better=True) == "a"
+
+
+# ----------------------------------------------------------------------------- a fast search backend in the bank
+def test_bank_with_an_ivf_backend_matches_exact_and_follows_changes(door_pairs):
+    from torchrl_mcnn.memory_bank import MemoryBank
+
+    obs, act = door_pairs
+    exact = MemoryBank.from_tensors(obs, act)
+    fast = MemoryBank.from_tensors(obs, act)
+    q = obs[::7] + 0.01 * torch.randn(obs[::7].shape, generator=torch.Generator().manual_seed(0))
+    fast.set_search_backend("ivf", calibration_queries=fast.normalize(q[:500]))
+    recall = (fast.lookup(q).index == exact.lookup(q).index).float().mean()
+    assert recall >= 0.99
+    # derived state: after loading other memories, the index is rebuilt (no stale answers)
+    other = MemoryBank.from_tensors(obs[:3000].flip(0), act[:3000].flip(0))
+    fast.load_state_dict(other.state_dict())
+    assert fast.search_backend == "exact"  # the saved bank's backend comes with its state
+    fast.set_search_backend("ivf")
+    recall = (fast.lookup(q).index == other.lookup(q).index).float().mean()
+    assert recall >= 0.95
+    assert MemoryBank.from_state_dict(fast.state_dict()).search_backend == "ivf"
+
+
+def test_unknown_or_missing_backend(monkeypatch):
+    import sys
+
+    from torchrl_mcnn.memory_bank import MemoryBank
+
+    with pytest.raises(ValueError, match="unknown search backend 'annoy'"):
+        MemoryBank(3, 1, search_backend="annoy")
+    monkeypatch.setitem(sys.modules, "faiss", None)
+    with pytest.raises(ImportError, match="pip install faiss-cpu"):
+        MemoryBank(3, 1, search_backend="faiss")

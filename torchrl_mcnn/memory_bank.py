@@ -155,10 +155,18 @@ class MemoryBank(nn.Module):
     _STATE = ("observations", "actions", "indices", "loc", "scale")
     _DERIVED = ("normed_observations", "search_sq_norms")
 
-    def __init__(self, obs_dim: int = 0, action_dim: int = 0, distance_space: DistanceSpace = "normalized"):
+    def __init__(
+        self,
+        obs_dim: int = 0,
+        action_dim: int = 0,
+        distance_space: DistanceSpace = "normalized",
+        search_backend: str = "exact",
+        search_options: Mapping | None = None,
+    ):
         super().__init__()
         _check_distance_space(distance_space)
         self.distance_space = distance_space
+        self.set_search_backend(search_backend, **dict(search_options or {}))
         self.register_buffer("observations", torch.zeros(0, obs_dim))
         self.register_buffer("actions", torch.zeros(0, action_dim))
         self.register_buffer("indices", torch.zeros(0, dtype=torch.long))
@@ -299,6 +307,23 @@ class MemoryBank(nn.Module):
                     setattr(self, name, new.clone())
         self._refresh(force=True)
 
+    def set_search_backend(self, backend: str = "exact", **options) -> None:
+        """How lookups search: ``"exact"`` (default), ``"faiss"`` / ``"ivf"`` (approximate, for large banks) or ``"auto"``.
+
+        See :mod:`torchrl_mcnn.search` (recall, speed and the size above which ``"auto"`` leaves the
+        exact search). An approximate index is derived state like the others: it is rebuilt whenever
+        the search tensors change. Keep approximate backends for evaluation and the transform; a loss
+        swaps tensors in at every step, which would rebuild the index each time.
+
+        Raises:
+            ValueError: for an unknown backend; ImportError (naming ``faiss-cpu``) if faiss is missing.
+        """
+        from torchrl_mcnn.search import IndexCache, make_index
+
+        make_index(backend, num_points=0, **options)  # validates the name and the options now, not at first lookup
+        self.search_backend = backend
+        self._search_cache = IndexCache(backend, **options)
+
     # ------------------------------------------------------------------ derived state
     def _state_key(self) -> tuple:
         return tuple(
@@ -351,12 +376,15 @@ class MemoryBank(nn.Module):
         return out
 
     def get_extra_state(self) -> dict:
-        return {"distance_space": self.distance_space}
+        return {"distance_space": self.distance_space, "search_backend": self.search_backend}
 
     def set_extra_state(self, state) -> None:
         space = state.get("distance_space") if isinstance(state, Mapping) else None
         _check_distance_space(space)
         self.distance_space = space
+        backend = state.get("search_backend", "exact")
+        if backend != self.search_backend:  # options (e.g. calibration queries) are not saved: defaults
+            self.set_search_backend(backend)
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
         # Validate the saved bank as a whole before writing anything; then resize the buffers so
@@ -475,12 +503,7 @@ class MemoryBank(nn.Module):
         flat = observation.reshape(-1, observation.shape[-1])
         normed = (flat - self.loc) / self.scale
         query = normed if self.distance_space == "normalized" else flat
-        if flat.shape[0] == 1:
-            # B = 1: a single fused matvec, no chunking machinery
-            scores = torch.addmv(search_sq, search, query[0], beta=1.0, alpha=-2.0)
-            idx = scores.min(dim=0).indices.reshape(1)
-        else:
-            idx = nearest_neighbors(query, search, 1, search_sq)[0].squeeze(1)
+        idx = self._search_cache.nearest(query, search, search_sq)  # exact: one addmv at B = 1, tiled GEMM above
         distance = (normed - normed_mem[idx]).norm(dim=-1)
         return MemoryMatch(
             index=idx.reshape(batch),
@@ -498,7 +521,10 @@ class MemoryBank(nn.Module):
         normed_sq = search_sq if self.distance_space == "normalized" else _sq_norms(normed_mem)
         batch = observation.shape[:-1]
         normed = self.normalize(observation.reshape(-1, observation.shape[-1]))
-        idx, dist = nearest_neighbors(normed, normed_mem, k, normed_sq)
+        if self.distance_space == "normalized":
+            idx, dist = self._search_cache.search(normed, normed_mem, k, normed_sq)
+        else:  # the index serves the raw search space; k-NN is always z-scored
+            idx, dist = nearest_neighbors(normed, normed_mem, k, normed_sq)
         return idx.reshape(*batch, k), dist.reshape(*batch, k)
 
     def forward(self, observation: torch.Tensor) -> MemoryMatch:
