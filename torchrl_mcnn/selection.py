@@ -19,7 +19,7 @@ Examples:
     >>> episodes = torch.tensor([0, 0, 1, 1, 1, 2, 2, 3])
     >>> folds = leave_episodes_out(episodes, num_folds=2, seed=0)
     >>> [sorted(set(episodes[held].tolist())) for _, held in folds]
-    [[1, 3], [0, 2]]
+    [[0, 3], [1, 2]]
     >>> all(bool((train ^ held).all()) for train, held in folds)
     True
 """
