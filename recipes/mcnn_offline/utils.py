@@ -522,9 +522,9 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
         idx = torch.randperm(obs.shape[0], generator=torch.Generator().manual_seed(0))[:sample]
         obs = obs[idx]
     with torch.no_grad():  # the actor itself, so the figures are the blend's own (any k, any lambda)
-        out = policy(TensorDict({"observation": obs}, [obs.shape[0]]))
-        w_train = out.get(policy.blend.out_keys[1])
-        raw = out.get(policy.blend.in_keys[2])
+        td = policy(TensorDict({"observation": obs}, [obs.shape[0]]))
+        w_train = td.get(policy.blend.out_keys[1])
+        raw = td.get(policy.blend.in_keys[2])
     out["w_train_mean"] = float(w_train.mean())
     # the hard clip's dead zone: outputs beyond +-1 get no gradient once beta = 0
     out["raw_beyond_clip_train"] = float((raw.abs() > 1).float().mean())
