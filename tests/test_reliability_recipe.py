@@ -431,8 +431,8 @@ def test_two_quick_ctrl_c_keep_the_checkpoint_and_the_resumed_run_matches(maze_t
     ("num_steps", 0, r"'num_steps' must be a positive integer or null"),
     ("network.num_cells", [64, 0], r"'network\.num_cells' must be a list of positive integers"),
     ("method", "gail", r"'method' is 'gail'; known methods: mcnn"),
-    ("device", "banana", r"'device' must be a torch device"),
-    pytest.param("device", "cuda", r"'device' is 'cuda', but this machine has no CUDA device.*device=cpu",
+    ("device", "banana", r"Config key 'device': Invalid device 'banana'"),
+    pytest.param("device", "cuda", r"Config key 'device': device='cuda': CUDA is not available.*device='cpu'",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")),
 ])
 def test_bad_config_values_fail_up_front_naming_the_key(maze_task, tmp_path, key, value, match):

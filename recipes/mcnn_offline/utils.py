@@ -32,7 +32,7 @@ from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, MLPBCActor, Neare
 from torchrl_mcnn.actor import INPUT_NORMS, input_normalization
 from torchrl_mcnn.builders import build_memories
 from torchrl_mcnn.data import build_dataset, load_minari_tensordict
-from torchrl_mcnn.data.loading import load_minari_dataset
+from torchrl_mcnn.data.loading import check_device, load_minari_dataset
 from torchrl_mcnn.data.registry import DATASETS
 from torchrl_mcnn.envs import make_env
 from torchrl_mcnn.evaluation import EvalResult, evaluate
@@ -71,25 +71,11 @@ def _check_int(cfg: Mapping[str, Any], key: str, *, minimum: int, optional: bool
 
 
 def _check_device(value: Any) -> None:
+    """The library's device check (:func:`torchrl_mcnn.data.loading.check_device`), naming the config key."""
     try:
-        device = torch.device(value)
-    except (RuntimeError, TypeError) as err:
-        raise ValueError(
-            f"Config key 'device' must be a torch device such as 'cpu' or 'cuda', got {value!r} ({err})."
-        ) from None
-    if device.type == "cpu":
-        return
-    backend = getattr(torch, device.type, None)
-    available = bool(backend is not None and hasattr(backend, "is_available") and backend.is_available())
-    if not available:
-        raise ValueError(
-            f"Config key 'device' is {value!r}, but this machine has no {device.type.upper()} device "
-            f"(torch.{device.type}.is_available() is False). Pass device=cpu."
-        )
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise ValueError(
-            f"Config key 'device' is {value!r}, but only {torch.cuda.device_count()} CUDA device(s) are visible."
-        )
+        check_device(value)
+    except ValueError as err:
+        raise ValueError(f"Config key 'device': {err}") from None
 
 
 def validate_config(cfg: Mapping[str, Any]) -> None:
