@@ -437,6 +437,17 @@ METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC", "mcnn": "MCNN
 PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
 
 
+def _group(rows: list[dict]) -> tuple[list[str], dict]:
+    """The cells (as sorted JSON, in first-seen order) and the rows of each (cell, method)."""
+    cells, by = [], {}
+    for r in rows:
+        c = json.dumps(r["cell"], sort_keys=True)
+        if c not in cells:
+            cells.append(c)
+        by.setdefault((c, r["method"]), []).append(r)
+    return cells, by
+
+
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     main = [r for r in rows if r["grid"] == "main"]
     lines = ["# Results", "",
@@ -456,14 +467,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              "  every eval episode. `median d eval` is the median distance to the nearest memory on those steps.",
              f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
-    cells = []
-    for r in main:
-        c = json.dumps(r["cell"], sort_keys=True)
-        if c not in cells:
-            cells.append(c)
-    by = {}
-    for r in main:
-        by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    cells, by = _group(main)
     planned = [json.dumps(c, sort_keys=True) for c in _cells("main", False)]
     complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
                 and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
@@ -569,14 +573,7 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
 
 def _select_section(sel: list[dict], main_by: dict) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline."""
-    cells = []
-    for r in sel:
-        c = json.dumps(r["cell"], sort_keys=True)
-        if c not in cells:
-            cells.append(c)
-    by = {}
-    for r in sel:
-        by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
+    cells, by = _group(sel)
     planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
