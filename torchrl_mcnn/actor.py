@@ -609,18 +609,19 @@ class MCNNActor(TensorDictSequential):
         self._check_memory_actions()
 
     # ------------------------------------------------------------------ saving and loading
-    def _check_memory_actions(self) -> None:
-        """Raises if a memory action lies outside the action bounds (the policy would return it)."""
+    def _check_memory_actions(self, actions: torch.Tensor | None = None) -> None:
+        """Raises if a memory action (the bank's, or ``actions``) lies outside the action bounds (the policy would return it)."""
         bank, scaler = self.memory_bank, self.blend.action_scaler
-        if not bank.is_built:
+        if actions is None and not bank.is_built:
             return
-        act, low, high = bank.actions, scaler.low, scaler.high
+        act = bank.actions if actions is None else actions.to(scaler.low)
+        low, high = scaler.low, scaler.high
         tol = 1e-5 * (high - low)
         outside = (act < low - tol) | (act > high + tol)
         if outside.any():
             row, dim = (int(i) for i in outside.nonzero()[0])
             raise ValueError(
-                f"MCNNActor: {int(outside.any(-1).sum())} of {bank.num_memories} memory actions lie outside the "
+                f"MCNNActor: {int(outside.any(-1).sum())} of {act.shape[0]} memory actions lie outside the "
                 f"action bounds (first: memory {row}, dim {dim}: {float(act[row, dim]):.4g} not in "
                 f"[{float(low[dim]):.4g}, {float(high[dim]):.4g}]). At a memory the policy returns its action: "
                 "clip the dataset's actions to the bounds, or pass the env's action_spec."
@@ -733,14 +734,7 @@ class MCNNActor(TensorDictSequential):
                 f"set_memories: new bank has obs/action sizes {(bank.obs_dim, bank.action_dim)}, the actor "
                 f"was built for {(self.memory_bank.obs_dim, self.memory_bank.action_dim)}."
             )
-        scaler = self.blend.action_scaler
-        tol = 1e-5 * (scaler.high - scaler.low)
-        act = bank.actions.to(scaler.low)
-        if ((act < scaler.low - tol) | (act > scaler.high + tol)).any():
-            raise ValueError(
-                f"set_memories: memory actions span [{float(act.min()):.4g}, {float(act.max()):.4g}], outside the "
-                f"actor's action bounds [{scaler.low.min().item():.4g}, {scaler.high.max().item():.4g}]; clip them first."
-            )
+        self._check_memory_actions(bank.actions)  # before anything is written
         self.memory_bank.set_memories(
             bank.observations, bank.actions, indices=bank.indices, loc=bank.loc, scale=bank.scale, eps=0.0
         )

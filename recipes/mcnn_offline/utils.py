@@ -949,10 +949,12 @@ def parse_candidate(key: str) -> dict[str, float]:
     return {"k": int(out["k"]), "lamda": float(out["lamda"]), **({"step": int(out["step"])} if "step" in out else {})}
 
 
-def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False) -> dict[str, float]:
+def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False,
+                  method: str = "mlp_bc") -> dict[str, float]:
     """Held-out action error of every (k, lambda, step) candidate, from leave-episodes-out folds.
 
-    For each fold the MLP-BC network is trained on the other episodes (same settings as the real run);
+    For each fold the network of ``method`` (an MLP-BC-type method of :data:`SELECTED_METHODS`) is trained
+    on the other episodes, with the same settings as the real run;
     at every ``select.interval`` steps each variant candidate, with the other episodes' points as
     memories, is scored by its mean squared action error (normalized units) on the held-out episodes.
     The fold errors are averaged, weighted by the number of held-out rows. No rollout is run and no
@@ -969,8 +971,8 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     weight_sum = 0
     for f, (train, held) in enumerate(folds):
         sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
-        policy, loss, _ = make_policy("mlp_bc", sub, cfg, seed=seed * 100 + f)
-        rb = make_replay_buffer(sub, cfg, "mlp_bc", seed=seed)
+        policy, loss, _ = make_policy(method, sub, cfg, seed=seed * 100 + f)
+        rb = make_replay_buffer(sub, cfg, method, seed=seed)
         held_obs, held_act = ds.obs[held], ds.act[held]
         n_held = int(held.sum())
 
@@ -1010,7 +1012,7 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     info: dict[str, Any] = {"select": mode}
     early = bool(sel["early_stop"]) and bool(steps)
     if mode == "holdout":
-        table = holdout_table(ds, cfg, seed)
+        table = holdout_table(ds, cfg, seed, method=method)
         info["holdout_errors"] = table
         grid = steps if early else [last]
         if method == "mcnn_interp":
