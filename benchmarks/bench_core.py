@@ -28,8 +28,8 @@ sys.path.insert(0, str(HERE))
 
 from _data import trajectory_dataset  # noqa: E402
 
-from torchrl_mcnn import builders  # noqa: E402
-from torchrl_mcnn.memory_bank import MemoryBank, nearest_neighbors  # noqa: E402
+from torchrl_mcnn.memories import builders  # noqa: E402
+from torchrl_mcnn.memories.bank import MemoryBank, nearest_neighbors  # noqa: E402
 
 
 def best_time(fn, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> float:
@@ -185,9 +185,10 @@ def bench_train(batch: int = 256, dim: int = 45, act_dim: int = 6, memories: int
 
         return step
 
-    from torchrl_mcnn.actor import MCNNActor, MLPBCActor
-    from torchrl_mcnn.loss import MCNNLoss
-    from torchrl_mcnn.transform import MemoryTransform
+    from torchrl_mcnn.envs.transforms import MemoryTransform
+    from torchrl_mcnn.modules.mcnn import MCNNActor
+    from torchrl_mcnn.modules.mlp import MLPBCActor
+    from torchrl_mcnn.objectives.mcnn import MCNNLoss
 
     # baseline, MLP-BC: the same 256-256 MLP on z-scored observations with a tanh head, torchrl BCLoss (MSE)
     torch.manual_seed(0)

@@ -10,7 +10,7 @@ Three parts, every ratio against a baseline measured in the same run; results go
   by leave-one-out, and the smallest nprobe reaching recall 0.99 on the timed queries) and the
   pure-torch IVF: build time, recall of the nearest memory against the exact search on the same
   queries, time per query and the throughput ratio to the exact search
-  (:func:`torchrl_mcnn.search.exact_nearest`, and ``nearest_neighbors``, today's ``MemoryBank.lookup``
+  (:func:`torchrl_mcnn.memories.search.exact_nearest`, and ``nearest_neighbors``, today's ``MemoryBank.lookup``
   path). Target: recall >= 0.99 at >= 10x the exact throughput.
 * ``crossover``: single-query time of exact vs faiss over M, giving the M above which
   ``make_index("auto")`` uses faiss (``AUTO_EXACT_MAX_POINTS``).
@@ -48,9 +48,15 @@ sys.path.insert(0, str(HERE))
 
 from _data import trajectory_dataset  # noqa: E402
 
-from torchrl_mcnn import search  # noqa: E402
-from torchrl_mcnn.memory_bank import MemoryBank, nearest_neighbors  # noqa: E402
-from torchrl_mcnn.search import FaissIndex, TorchIVFIndex, exact_nearest, faiss_available, recall_at_1  # noqa: E402
+from torchrl_mcnn.memories import search  # noqa: E402
+from torchrl_mcnn.memories.bank import MemoryBank, nearest_neighbors  # noqa: E402
+from torchrl_mcnn.memories.search import (  # noqa: E402
+    FaissIndex,
+    TorchIVFIndex,
+    exact_nearest,
+    faiss_available,
+    recall_at_1,
+)
 
 B_LARGE = 1024
 

@@ -49,7 +49,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchrl_mcnn.baselines import NearestNeighborActor
 from torchrl_mcnn.data import build_dataset, load_minari_tensordict
 from torchrl_mcnn.data.adroit import evaluate_dapg_policy
 from torchrl_mcnn.data.pointmaze import (
@@ -60,6 +59,7 @@ from torchrl_mcnn.data.pointmaze import (
 )
 from torchrl_mcnn.data.registry import DATASETS, dataset_id
 from torchrl_mcnn.evaluation import evaluate
+from torchrl_mcnn.modules.nonparametric import NearestNeighborActor
 from torchrl_mcnn.tasks import get_task, normalized_score, shared_data_dir
 
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -3,7 +3,7 @@
     python benchmarks/input_norm.py --task door-expert --num-episodes 10 --seeds 0 1 2
 
 Trains torchrl_mcnn's MLP-BC (256-256 ReLU, tanh head, Adam 3e-4, batch 256) with each input
-normalization of :func:`torchrl_mcnn.actor.input_normalization` and scores it on validation episode
+normalization of :func:`torchrl_mcnn.modules.normalization.input_normalization` and scores it on validation episode
 seeds (50000, 50001, ...), never on the evaluation seeds of ``docs/results.md`` (10000, ...), so
 the default it informs is not tuned on the numbers we report. It also measures *why* z-scoring
 can hurt: how far, in training standard deviations, the states the policy visits lie from the
@@ -43,10 +43,11 @@ def main(argv=None) -> None:
     from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
     from torchrl.objectives import BCLoss
 
-    from torchrl_mcnn.actor import MLPBCActor, input_normalization
     from torchrl_mcnn.data import load_minari_tensordict
-    from torchrl_mcnn.envs import make_env
+    from torchrl_mcnn.envs.factory import make_env
     from torchrl_mcnn.evaluation import evaluate
+    from torchrl_mcnn.modules.mlp import MLPBCActor
+    from torchrl_mcnn.modules.normalization import input_normalization
     from torchrl_mcnn.tasks import TASKS
 
     task = TASKS[args.task]

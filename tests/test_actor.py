@@ -7,7 +7,7 @@ from torch import nn
 from torchrl.data import Bounded
 
 from torchrl_mcnn import MCNNActor, MLPBCActor, NearestNeighborActor, VINNActor
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.memories.bank import MemoryBank
 
 
 @pytest.fixture

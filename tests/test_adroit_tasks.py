@@ -24,7 +24,7 @@ from torchrl_mcnn.data.adroit import (
     expert_policy_path,
 )
 from torchrl_mcnn.data.registry import DATASETS, build_dataset, dataset_id
-from torchrl_mcnn.envs import SUCCESS_KEY, make_env
+from torchrl_mcnn.envs.factory import SUCCESS_KEY, make_env
 from torchrl_mcnn.evaluation import episode_success, evaluate
 from torchrl_mcnn.tasks import ADROIT_REF_SCORES, SHARED_DATA_ENV_VAR, TASKS, normalized_score
 

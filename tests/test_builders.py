@@ -8,18 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_mcnn.builders import (
-    IVFIndex,
-    _aggregate_pulls,
-    _EdgeGraph,
-    build_memories,
-    kmeans,
-    kmeans_plusplus,
-    neural_gas,
-    quantization_error,
-    snap_to_data,
-)
-from torchrl_mcnn.memory_bank import MemoryBank, nearest_neighbors
+from torchrl_mcnn.memories._utils import quantization_error
+from torchrl_mcnn.memories.bank import MemoryBank, nearest_neighbors
+from torchrl_mcnn.memories.builders import build_memories
+from torchrl_mcnn.memories.ivf import IVFIndex
+from torchrl_mcnn.memories.kmeans import kmeans, kmeans_plusplus
+from torchrl_mcnn.memories.neural_gas import _aggregate_pulls, _EdgeGraph, neural_gas
+from torchrl_mcnn.memories.snapping import snap_to_data
 
 
 # ----------------------------------------------------------------------------- data

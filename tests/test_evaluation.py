@@ -17,7 +17,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mcnn.data.flatten import flatten_obs_dict
-from torchrl_mcnn.envs import SUCCESS_KEY, FlattenObservation, make_env
+from torchrl_mcnn.envs.factory import SUCCESS_KEY, FlattenObservation, make_env
 from torchrl_mcnn.evaluation import EvalResult, episode_success, evaluate, evaluate_many
 from torchrl_mcnn.tasks import TASKS, get_task, normalized_score
 

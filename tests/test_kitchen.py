@@ -25,7 +25,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mcnn.data import load_minari_tensordict
-from torchrl_mcnn.envs import SUBTASKS_KEY, SUCCESS_KEY, SubtaskInfoReader, make_env
+from torchrl_mcnn.envs.factory import SUBTASKS_KEY, SUCCESS_KEY, SubtaskInfoReader, make_env
 from torchrl_mcnn.evaluation import episode_success, evaluate
 from torchrl_mcnn.tasks import KITCHEN_REF_SCORES, KITCHEN_SUBTASKS, TASKS, get_task, normalized_score
 

@@ -10,8 +10,10 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, VINNActor, build_memories
-from torchrl_mcnn.actor import INPUT_NORMS, MLPBCActor, input_normalization, knn_memory_term
 from torchrl_mcnn.functional import mcnn_blend
+from torchrl_mcnn.modules.mcnn import knn_memory_term
+from torchrl_mcnn.modules.mlp import MLPBCActor
+from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,7 @@ def test_k1_is_exactly_the_paper_blend(data):
 def test_knn_actor_at_lambda_zero_is_vinn(data):
     obs, act, q = data
     vinn = VINNActor(obs, act, k=10)
-    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.memories.bank import MemoryBank
 
     bank = MemoryBank.from_tensors(obs, act, loc=vinn.memory_bank.loc, scale=vinn.memory_bank.scale)
     actor = MCNNActor(bank, lamda=0.0, k=10)
@@ -71,7 +73,7 @@ def test_knn_keys_through_the_transform_and_the_loss(data):
 
 
 def test_knn_transform_spec_in_an_env(door_pairs):
-    from torchrl_mcnn.envs import make_env
+    from torchrl_mcnn.envs.factory import make_env
 
     obs, act = door_pairs
     env = make_env("door-human", seed=0)
@@ -176,7 +178,7 @@ def test_leave_episodes_out_and_errors(door_demos):
 
 def test_variant_action_errors_match_the_actor(data):
     """The vectorised held-out errors equal those of the actor built for each candidate."""
-    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.memories.bank import MemoryBank
     from torchrl_mcnn.selection import choose_candidate, variant_action_errors
 
     obs, act, q = data
@@ -197,7 +199,7 @@ def test_variant_action_errors_match_the_actor(data):
 
 # ----------------------------------------------------------------------------- a fast search backend in the bank
 def test_bank_with_an_ivf_backend_matches_exact_and_follows_changes(door_pairs):
-    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.memories.bank import MemoryBank
 
     obs, act = door_pairs
     exact = MemoryBank.from_tensors(obs, act)
@@ -219,7 +221,7 @@ def test_bank_with_an_ivf_backend_matches_exact_and_follows_changes(door_pairs):
 def test_unknown_or_missing_backend(monkeypatch):
     import sys
 
-    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.memories.bank import MemoryBank
 
     with pytest.raises(ValueError, match="unknown search backend 'annoy'"):
         MemoryBank(3, 1, search_backend="annoy")

@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, build_memories
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.memories.bank import MemoryBank
 
 
 def _train(loss_module, params, obs, act, steps=300, seed=0):

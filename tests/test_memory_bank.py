@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_mcnn.memory_bank import MemoryBank, nearest_neighbors
+from torchrl_mcnn.memories.bank import MemoryBank, nearest_neighbors
 
 
 def _bank(m=64, d=5, a=3, seed=0, **kw):

@@ -22,9 +22,9 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from torchrl_mcnn.baselines import NearestNeighborActor
 from torchrl_mcnn.data import build_dataset, load_minari_tensordict
 from torchrl_mcnn.evaluation import evaluate, evaluate_many
+from torchrl_mcnn.modules.nonparametric import NearestNeighborActor
 from torchrl_mcnn.tasks import get_task, normalized_score
 
 EPISODES = 8

@@ -153,7 +153,7 @@ def test_transform_shares_the_actor_bank_after_a_load(pairs, queries):
 def test_collector_weight_sync_in_process_and_multiprocess(pairs):
     from torchrl.collectors import Collector, MultiSyncCollector
 
-    from torchrl_mcnn.envs import make_env
+    from torchrl_mcnn.envs.factory import make_env
 
     a, b = _actor(pairs, 0), _actor(pairs, 1)
 

@@ -23,7 +23,7 @@ from torchrl_mcnn.data import (
 )
 from torchrl_mcnn.data.__main__ import main as cli_main
 from torchrl_mcnn.data.loading import delete_local_dataset, validate_dataset_id
-from torchrl_mcnn.envs import make_env
+from torchrl_mcnn.envs.factory import make_env
 from torchrl_mcnn.evaluation import check_policy_output, evaluate, evaluate_many
 
 OBS_SPACE = gym.spaces.Box(-10.0, 10.0, (4,), np.float32)

@@ -1,4 +1,4 @@
-"""Search backends (torchrl_mcnn.search): exactness, recall against the exact search, errors, caching."""
+"""Search backends (torchrl_mcnn.memories.search): exactness, recall against the exact search, errors, caching."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import sys
 import pytest
 import torch
 
-from torchrl_mcnn import search
-from torchrl_mcnn.memory_bank import nearest_neighbors
-from torchrl_mcnn.search import (
+from torchrl_mcnn.memories import search
+from torchrl_mcnn.memories.bank import nearest_neighbors
+from torchrl_mcnn.memories.search import (
     AUTO_EXACT_MAX_POINTS,
     ExactIndex,
     FaissIndex,

@@ -233,7 +233,7 @@ class TestMemoryTransformTemplate:
 
     def test_transform_env(self):
         """On the project's PointMaze env: reset and step each write the keys of their own observation."""
-        from torchrl_mcnn.envs import make_env
+        from torchrl_mcnn.envs.factory import make_env
 
         torch.manual_seed(0)
         data = make_env("pointmaze-umaze", seed=0).rollout(ROLLOUT_STEPS)

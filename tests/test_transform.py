@@ -8,7 +8,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, build_memories
-from torchrl_mcnn.envs import make_env
+from torchrl_mcnn.envs.factory import make_env
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """Policy evaluation on the real MuJoCo envs: returns, D4RL normalized scores and success rates.
 
 :func:`evaluate` runs ``episodes`` deterministic episodes of a policy in the env built by
-:func:`torchrl_mcnn.envs.make_env`. Episode ``i`` starts from ``env.reset(seed=seed + i)``: two
+:func:`torchrl_mcnn.envs.factory.make_env`. Episode ``i`` starts from ``env.reset(seed=seed + i)``: two
 policies evaluated with the same ``seed`` (and :func:`evaluate_many` always does this) meet the
 same initial states and goals, so their scores can be compared episode by episode.
 
@@ -51,7 +51,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mcnn.data.loading import check_device
-from torchrl_mcnn.envs import SUBTASKS_KEY, SUCCESS_KEY, make_env, resolve_task
+from torchrl_mcnn.envs.factory import SUBTASKS_KEY, SUCCESS_KEY, make_env, resolve_task
 from torchrl_mcnn.tasks import TaskSpec, normalized_score
 
 __all__ = [
@@ -303,7 +303,7 @@ def check_policy_output(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_mcnn.envs import make_env
+        >>> from torchrl_mcnn.envs.factory import make_env
         >>> env = make_env("pointmaze-umaze")
         >>> check_policy_output(TensorDict(action=torch.zeros(2)), env)
         >>> check_policy_output(TensorDict(action=torch.zeros(3)), env)  # doctest: +ELLIPSIS
@@ -435,7 +435,7 @@ def evaluate(
         progress: show a tqdm progress bar over episodes.
         return_rollouts: keep each episode's rollout TensorDict (with whatever the policy wrote,
             e.g. ``("memory", "weight")``) in :attr:`EvalResult.rollouts`.
-        env: an env from :func:`~torchrl_mcnn.envs.make_env` to reuse (it is not closed).
+        env: an env from :func:`~torchrl_mcnn.envs.factory.make_env` to reuse (it is not closed).
         num_threads: torch intra-op threads during the evaluation (restored afterwards). A rollout
             feeds the policy one observation at a time, where extra threads only add
             synchronisation: on a loaded 2-core machine a 20k-point 1-NN step took ~6 ms with 2
@@ -448,7 +448,7 @@ def evaluate(
     Returns:
         An :class:`EvalResult`; ``normalized`` is ``None`` when no reference scores are available;
         ``subtasks_completed`` is filled for envs that report sub-tasks (Franka Kitchen: the
-        ``("next", "subtasks_completed")`` entry of :func:`~torchrl_mcnn.envs.make_env`, its last
+        ``("next", "subtasks_completed")`` entry of :func:`~torchrl_mcnn.envs.factory.make_env`, its last
         value per episode), and :attr:`EvalResult.score` is then their mean.
 
     Raises:

@@ -35,7 +35,7 @@ import torch  # noqa: E402
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from torchrl_mcnn.envs import make_env, resolve_task  # noqa: E402
+from torchrl_mcnn.envs.factory import make_env, resolve_task  # noqa: E402
 from torchrl_mcnn.evaluation import _CheckedPolicy, _set_eval  # noqa: E402
 from torchrl_mcnn.tasks import TaskSpec  # noqa: E402
 

@@ -33,9 +33,9 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict
 
-from torchrl_mcnn.actor import MCNNActor, knn_memory_term
 from torchrl_mcnn.functional import squash
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.memories.bank import MemoryBank
+from torchrl_mcnn.modules.mcnn import MCNNActor, knn_memory_term
 
 __all__ = ["leave_episodes_out", "variant_action_errors", "choose_candidate", "SELECTION_MODES"]
 

@@ -29,13 +29,13 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.objectives import BCLoss
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, MLPBCActor, NearestNeighborActor, VINNActor
-from torchrl_mcnn.actor import INPUT_NORMS, input_normalization
-from torchrl_mcnn.builders import build_memories
 from torchrl_mcnn.data import build_dataset, load_minari_tensordict
 from torchrl_mcnn.data.loading import check_device, load_minari_dataset
 from torchrl_mcnn.data.registry import DATASETS
-from torchrl_mcnn.envs import make_env
+from torchrl_mcnn.envs.factory import make_env
 from torchrl_mcnn.evaluation import EvalResult, evaluate
+from torchrl_mcnn.memories.builders import build_memories
+from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 from torchrl_mcnn.selection import SELECTION_MODES
 from torchrl_mcnn.tasks import TASKS, TaskSpec
 
@@ -854,7 +854,7 @@ def make_variant(bc_actor: MLPBCActor, observations: torch.Tensor, actions: torc
     """
     import copy
 
-    from torchrl_mcnn.memory_bank import MemoryBank
+    from torchrl_mcnn.memories.bank import MemoryBank
 
     scaler, net, head = bc_actor.module
     clip = float(scaler.clip) if torch.isfinite(scaler.clip) else None

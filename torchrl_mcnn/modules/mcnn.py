@@ -5,7 +5,7 @@ nearest-memory keys under ``("memory", ...)`` (``index``, ``distance``, ``action
 blend ``weight``), the z-scored observation at ``("mcnn", "observation")`` and the raw backbone
 output at ``("mcnn", "raw_action")``. It works as-is in ``env.rollout``, in
 ``torchrl.collectors.Collector`` and in a plain training loop (with ``BCLoss`` or
-:class:`~torchrl_mcnn.loss.MCNNLoss`).
+:class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss`).
 
 Examples:
     >>> import torch
@@ -25,16 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 from collections.abc import Sequence
-from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import MLP
 
 from torchrl_mcnn.functional import (
     SquashName,
@@ -44,24 +41,24 @@ from torchrl_mcnn.functional import (
     memory_weight,
     squash,
 )
-from torchrl_mcnn.memory_bank import MemoryBank, load_or_restore
+from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
+from torchrl_mcnn.modules.mlp import _wrap_backbone
+from torchrl_mcnn.modules.normalization import ActionScaler, ObservationScaler
 
 __all__ = [
-    "MemoryLookup",
-    "ObservationScaler",
-    "MCNNBlend",
-    "MCNNActor",
-    "MLPBCActor",
-    "ActionScaler",
-    "make_mlp",
-    "input_normalization",
-    "INPUT_NORMS",
-    "knn_memory_term",
     "MEMORY_KEYS",
+    "MCNNActor",
+    "MCNNBlend",
+    "MemoryLookup",
+    "check_k",
+    "knn_memory_term",
     "memory_key_path",
+    "memory_out_keys",
 ]
 
+
 logger = logging.getLogger(__name__)
+
 
 #: Keys the lookup writes (relative to its ``memory_key`` prefix).
 MEMORY_KEYS = ("index", "distance", "action")
@@ -73,64 +70,11 @@ def memory_key_path(prefix: NestedKey, name: str) -> tuple[str, ...]:
     return (*prefix, name)
 
 
-def make_mlp(in_features: int, out_features: int, num_cells: Sequence[int] = (256, 256)) -> MLP:
-    """The paper's backbone: a torchrl ``MLP`` with ReLU hidden layers (256-256 by default)."""
-    return MLP(in_features=in_features, out_features=out_features, num_cells=list(num_cells), activation_class=nn.ReLU)
-
-
-class ActionScaler(nn.Module):
-    """Maps actions between env units ``[low, high]`` and normalized units ``[-1, 1]``.
-
-    Args:
-        low: ``(A,)`` lower bounds (or a scalar); defaults to -1.
-        high: ``(A,)`` upper bounds; defaults to 1.
-        action_dim: the action size, to expand scalar bounds.
-
-    Raises:
-        ValueError: if a bound is not finite or ``high <= low``.
-    """
-
-    def __init__(self, low=None, high=None, action_dim: int | None = None):
-        super().__init__()
-        low = torch.as_tensor(-1.0 if low is None else low, dtype=torch.get_default_dtype())
-        high = torch.as_tensor(1.0 if high is None else high, dtype=torch.get_default_dtype())
-        if action_dim is not None:
-            low, high = low.expand(action_dim).clone(), high.expand(action_dim).clone()
-        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
-            raise ValueError(
-                "MCNN needs finite action bounds to normalize actions to [-1, 1]; got low/high "
-                f"{low.tolist()} / {high.tolist()}. Pass a Bounded action spec or action_low/action_high."
-            )
-        if (high <= low).any():
-            raise ValueError(f"action bounds must satisfy high > low, got low={low.tolist()}, high={high.tolist()}.")
-        self.register_buffer("low", low)
-        self.register_buffer("high", high)
-
-    def normalize(self, action: torch.Tensor) -> torch.Tensor:
-        return 2.0 * (action - self.low) / (self.high - self.low) - 1.0
-
-    def unnormalize(self, action: torch.Tensor) -> torch.Tensor:
-        return self.low + (action + 1.0) * 0.5 * (self.high - self.low)
-
-    @classmethod
-    def from_spec(cls, action_spec, action_dim: int | None = None) -> ActionScaler:
-        """From a torchrl ``Bounded`` spec (or ``None`` for ``[-1, 1]``)."""
-        if action_spec is None:
-            return cls(action_dim=action_dim)
-        space = getattr(action_spec, "space", None)
-        if space is None or not hasattr(space, "low"):
-            raise ValueError(
-                f"MCNN needs a bounded action spec (torchrl Bounded); got {type(action_spec).__name__}. "
-                "Pass action_low/action_high instead."
-            )
-        return cls(space.low, space.high)
-
-
 class MemoryLookup(TensorDictModuleBase):
     """Writes the nearest memory of ``observation`` under ``memory_key``: ``index``, ``distance``, ``action``.
 
     This is the single lookup code path, shared by :class:`MCNNActor` and
-    :class:`~torchrl_mcnn.transform.MemoryTransform`.
+    :class:`~torchrl_mcnn.envs.transforms.MemoryTransform`.
 
     Args:
         memory_bank: the bank to search.
@@ -139,7 +83,7 @@ class MemoryLookup(TensorDictModuleBase):
         reuse: if ``True`` and the input already carries the memory keys (e.g. written by a
             ``MemoryTransform`` on the replay buffer), they are used as they are. Leave it off in
             env rollouts: ``step_mdp`` carries the previous step's keys over, so they would be
-            stale. :class:`~torchrl_mcnn.loss.MCNNLoss` switches it on only inside its forward
+            stale. :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` switches it on only inside its forward
             (``reuse_memory_keys=True``), where the keys come from the replay buffer.
         k: nearest memories to write. ``k = 1`` (default) writes only the nearest one; for
             ``k > 1`` the ``k`` nearest (sorted) also go under ``(memory_key, "neighbors", ...)``
@@ -227,104 +171,6 @@ def memory_out_keys(memory_key: NestedKey, k: int) -> list[tuple[str, ...]]:
     if k > 1:
         keys += [memory_key_path(memory_key_path(memory_key, "neighbors"), name) for name in MEMORY_KEYS]
     return keys
-
-
-#: Input normalizations of a network (see :func:`input_normalization`).
-InputNorm = Literal["none", "zscore", "zscore_clip", "isotropic"]
-INPUT_NORMS: tuple[str, ...] = ("none", "zscore", "zscore_clip", "isotropic")
-
-
-def input_normalization(
-    observations: torch.Tensor, kind: InputNorm = "none", *, eps: float = 1e-3, clip: float = 5.0
-) -> tuple[torch.Tensor, torch.Tensor, float | None]:
-    """``(loc, scale, clip)`` of a network's input ``clamp((obs - loc) / scale, -clip, clip)``, fitted on data.
-
-    This is the *network's* input; where memories are searched is the bank's own z-scoring.
-
-    * ``"none"``: the raw observation (loc 0, scale 1), as d3rlpy's and CORL's BC without a scaler.
-    * ``"zscore"``: per-dimension mean and standard deviation (floored at ``eps``), the usual
-      observation normalization (torchrl ``ObservationNorm(standard_normal=True)``).
-    * ``"zscore_clip"``: z-score with the result clipped to ``[-clip, clip]`` (as SB3's
-      ``VecNormalize(clip_obs=...)``): a dimension that barely moves in the demos cannot send the
-      network far outside what it was trained on.
-    * ``"isotropic"``: one scale for every dimension (the root mean variance), which keeps the
-      geometry of the raw observation and only fixes its overall size.
-
-    Raises:
-        ValueError: for an unknown ``kind`` or observations that are not ``(N, D)`` with ``N >= 1``.
-
-    Examples:
-        >>> import torch
-        >>> obs = torch.tensor([[0.0, 10.0], [2.0, 10.1]])
-        >>> input_normalization(obs, "zscore")[1]
-        tensor([1.0000, 0.0500])
-        >>> input_normalization(obs, "none")[:2]
-        (tensor([0., 0.]), tensor([1., 1.]))
-    """
-    if kind not in INPUT_NORMS:
-        raise ValueError(f"Unknown input normalization {kind!r}; expected one of {', '.join(map(repr, INPUT_NORMS))}.")
-    if observations.ndim != 2 or observations.shape[0] == 0:
-        raise ValueError(f"input_normalization: observations must be (N, D) with N >= 1, got {tuple(observations.shape)}.")
-    d = observations.shape[-1]
-    if kind == "none":
-        return observations.new_zeros(d), observations.new_ones(d), None
-    loc = observations.mean(0)
-    std = observations.std(0, unbiased=False)
-    if kind == "isotropic":
-        return loc, std.pow(2).mean().sqrt().clamp_min(eps).expand(d).clone(), None
-    return loc, std.clamp_min(eps), (float(clip) if kind == "zscore_clip" else None)
-
-
-class ObservationScaler(TensorDictModuleBase):
-    """Writes the network's input ``clamp((obs - loc) / scale, -clip, clip)``.
-
-    ``loc``, ``scale`` and ``clip`` are buffers (saved with the weights; ``clip = inf`` is no clip).
-
-    Args:
-        loc: ``(D,)`` mean.
-        scale: ``(D,)`` scale (already clamped).
-        in_key: observation key.
-        out_key: where the normalized observation goes.
-        clip: optional bound on the normalized values.
-    """
-
-    def __init__(
-        self,
-        loc: torch.Tensor,
-        scale: torch.Tensor,
-        in_key: NestedKey = "observation",
-        out_key: NestedKey = ("mcnn", "observation"),
-        clip: float | None = None,
-    ):
-        super().__init__()
-        self.register_buffer("loc", loc.detach().clone())
-        self.register_buffer("scale", scale.detach().clone())
-        clip = math.inf if clip is None else check_real("clip", clip, low=0.0, low_inclusive=False)
-        self.register_buffer("clip", torch.tensor(clip, dtype=self.loc.dtype))
-        self.in_keys = [in_key]
-        self.out_keys = [out_key]
-
-    def set_stats(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
-        """Updates loc/scale in place (visible to losses holding functional copies)."""
-        if loc.shape != self.loc.shape:
-            raise ValueError(
-                f"ObservationScaler: new loc has shape {tuple(loc.shape)}, the actor was built for "
-                f"{tuple(self.loc.shape)}; build a new actor for a different observation size."
-            )
-        self.loc.copy_(loc)
-        self.scale.copy_(scale)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs = tensordict.get(self.in_keys[0])
-        if obs.shape[-1] != self.loc.shape[-1]:
-            raise ValueError(
-                f"{self.in_keys[0]!r} has shape {tuple(obs.shape)}, expected (*batch, {self.loc.shape[-1]})."
-            )
-        x = (obs - self.loc) / self.scale
-        if torch.isfinite(self.clip):
-            x = x.clamp(-self.clip, self.clip)
-        tensordict.set(self.out_keys[0], x)
-        return tensordict
 
 
 class MCNNBlend(TensorDictModuleBase):
@@ -434,7 +280,7 @@ class MCNNBlend(TensorDictModuleBase):
 
     @contextlib.contextmanager
     def beta_context(self, beta: float):
-        """Temporarily sets ``beta`` (used by :class:`~torchrl_mcnn.loss.MCNNLoss` during training)."""
+        """Temporarily sets ``beta`` (used by :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` during training)."""
         previous, self.beta = self.beta, float(beta)
         try:
             yield
@@ -488,27 +334,12 @@ def knn_memory_term(
     return a_m, w
 
 
-def _wrap_backbone(
-    backbone: nn.Module | TensorDictModuleBase | None,
-    obs_dim: int,
-    action_dim: int,
-    num_cells: Sequence[int],
-    in_key: NestedKey,
-    out_key: NestedKey,
-) -> TensorDictModuleBase:
-    if backbone is None:
-        backbone = make_mlp(obs_dim, action_dim, num_cells)
-    if isinstance(backbone, TensorDictModuleBase):
-        return backbone
-    return TensorDictModule(backbone, in_keys=[in_key], out_keys=[out_key])
-
-
 class MCNNActor(TensorDictSequential):
     """The MCNN policy as a ``TensorDictSequential``: lookup, scaler, backbone, blend.
 
     Args:
-        memory_bank: a built :class:`~torchrl_mcnn.memory_bank.MemoryBank` (see
-            :func:`~torchrl_mcnn.builders.build_memories`). Its ``loc``/``scale`` z-score the
+        memory_bank: a built :class:`~torchrl_mcnn.memories.bank.MemoryBank` (see
+            :func:`~torchrl_mcnn.memories.builders.build_memories`). Its ``loc``/``scale`` z-score the
             backbone input.
         backbone: any ``nn.Module`` mapping the z-scored observation ``(*B, D)`` to a raw action
             ``(*B, A)``, or a ``TensorDictModule`` (it should read ``("mcnn", "observation")``
@@ -740,65 +571,3 @@ class MCNNActor(TensorDictSequential):
         )
         if update_normalization:
             self.observation_scaler.set_stats(bank.loc, bank.scale)
-
-
-class MLPBCActor(TensorDictSequential):
-    """The MLP-BC baseline: the same z-scored MLP with a tanh head, and no memories.
-
-    Args:
-        loc: ``(D,)`` input mean (see :func:`input_normalization`: zeros for no normalization).
-        scale: ``(D,)`` input scale (ones for no normalization).
-        action_dim: ``A``.
-        backbone: optional module replacing the default 256-256 ReLU MLP.
-        action_spec / action_low / action_high: action bounds (default ``[-1, 1]``).
-        head: ``"tanh"`` (default) or ``"hard"`` (clamp).
-        input_clip: optional bound on the normalized input (``"zscore_clip"``).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> actor = MLPBCActor(torch.zeros(4), torch.ones(4), action_dim=2)
-        >>> actor(TensorDict({"observation": torch.randn(3, 4)}, [3]))["action"].abs().max() <= 1
-        tensor(True)
-    """
-
-    def __init__(
-        self,
-        loc: torch.Tensor,
-        scale: torch.Tensor,
-        action_dim: int,
-        backbone: nn.Module | TensorDictModuleBase | None = None,
-        *,
-        action_spec=None,
-        action_low=None,
-        action_high=None,
-        head: Literal["tanh", "hard"] = "tanh",
-        num_cells: Sequence[int] = (256, 256),
-        in_key: NestedKey = "observation",
-        out_key: NestedKey = "action",
-        input_clip: float | None = None,
-    ):
-        scaler = ActionScaler.from_spec(action_spec) if action_spec is not None else ActionScaler(
-            action_low, action_high, action_dim=action_dim
-        )
-        norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
-        scaler_obs = ObservationScaler(
-            torch.as_tensor(loc), torch.as_tensor(scale), in_key=in_key, out_key=norm_key, clip=input_clip
-        )
-        net = _wrap_backbone(backbone, scaler_obs.loc.shape[-1], action_dim, num_cells, norm_key, raw_key)
-        head_module = _SquashHead(scaler, head, net.out_keys[0], out_key)
-        super().__init__(scaler_obs, net, head_module)
-
-
-class _SquashHead(TensorDictModuleBase):
-    def __init__(self, scaler: ActionScaler, kind: SquashName, in_key: NestedKey, out_key: NestedKey):
-        super().__init__()
-        self.action_scaler = scaler
-        self.kind = kind
-        self.in_keys = [in_key]
-        self.out_keys = [out_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raw = tensordict.get(self.in_keys[0])
-        tensordict.set(self.out_keys[0], self.action_scaler.unnormalize(squash(raw, self.kind)))
-        return tensordict

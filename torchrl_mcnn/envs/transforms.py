@@ -4,7 +4,7 @@ Fitted like ``ObservationNorm.init_stats``, but on data: :meth:`MemoryTransform.
 takes a ``TensorDict`` or a ``ReplayBuffer``. Appended to a ``ReplayBuffer`` it writes the
 nearest-memory keys into each sampled batch; appended to a ``TransformedEnv`` it writes them
 into every observation and updates the observation spec, so ``check_env_specs`` passes.
-It uses the same lookup module (:class:`~torchrl_mcnn.actor.MemoryLookup`) as the actor.
+It uses the same lookup module (:class:`~torchrl_mcnn.modules.mcnn.MemoryLookup`) as the actor.
 
 Examples:
     >>> import torch
@@ -31,9 +31,9 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, ReplayBuffer, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_mcnn.actor import MemoryLookup, check_k, memory_out_keys
-from torchrl_mcnn.builders import build_memories
-from torchrl_mcnn.memory_bank import DistanceSpace, MemoryBank
+from torchrl_mcnn.memories.bank import DistanceSpace, MemoryBank
+from torchrl_mcnn.memories.builders import build_memories
+from torchrl_mcnn.modules.mcnn import MemoryLookup, check_k, memory_out_keys
 
 __all__ = ["MemoryTransform", "collect_pairs"]
 
@@ -126,7 +126,7 @@ class MemoryTransform(Transform):
             num_memories: an exact count instead of ``fraction``.
             seed: builder seed.
             action_key: where the actions are.
-            **kwargs: passed to :func:`~torchrl_mcnn.builders.build_memories`.
+            **kwargs: passed to :func:`~torchrl_mcnn.memories.builders.build_memories`.
 
         Returns:
             The (shared) memory bank.

@@ -24,9 +24,9 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from torchrl_mcnn.actor import MCNNActor
 from torchrl_mcnn.functional import beta_schedule, squash
-from torchrl_mcnn.memory_bank import load_or_restore
+from torchrl_mcnn.memories.bank import load_or_restore
+from torchrl_mcnn.modules.mcnn import MCNNActor
 
 __all__ = ["MCNNLoss"]
 
@@ -45,7 +45,7 @@ class MCNNLoss(LossModule):
       functional copy of its buffers.
 
     Args:
-        actor_network: an :class:`~torchrl_mcnn.actor.MCNNActor`.
+        actor_network: an :class:`~torchrl_mcnn.modules.mcnn.MCNNActor`.
 
     Keyword Args:
         loss_function: ``"l2"`` (MSE, default), ``"l1"`` or ``"smooth_l1"``.
@@ -60,7 +60,7 @@ class MCNNLoss(LossModule):
             network alone, ``L * squash(g(s))`` (it learns a full policy, as MLP-BC does) while
             the memories blend in at inference only. This is the "interpolating" variant.
         reuse_memory_keys: use the nearest-memory keys already in the batch (written once for
-            the whole dataset by a :class:`~torchrl_mcnn.transform.MemoryTransform`) instead of
+            the whole dataset by a :class:`~torchrl_mcnn.envs.transforms.MemoryTransform`) instead of
             searching the bank at every step. Only the loss's own forward reuses them.
     """
 

@@ -3,14 +3,14 @@
 A :class:`SearchIndex` is built once on a base ``(M, D)`` (the memories) and answers
 ``search(queries (N, D), k) -> (index (N, k) int64, distance (N, k))``. Whatever the backend, the
 returned distances are exact L2 distances recomputed on the returned rows (as
-:func:`~torchrl_mcnn.memory_bank.nearest_neighbors` does), sorted by increasing distance; only the
+:func:`~torchrl_mcnn.memories.bank.nearest_neighbors` does), sorted by increasing distance; only the
 *choice* of rows of an approximate backend can differ from the exact search.
 
 * :class:`ExactIndex`: exhaustive search in torch (:func:`exact_nearest`, :func:`exact_knn`). The default.
 * :class:`FaissIndex`: a `faiss <https://github.com/facebookresearch/faiss>`_ ``IndexIVFFlat``
   (default) or ``IndexHNSWFlat``; needs ``pip install faiss-cpu`` (or ``torchrl-mcnn[fast]``).
 * :class:`TorchIVFIndex`: the inverted-file index of :mod:`~torchrl_mcnn.builders`
-  (:class:`~torchrl_mcnn.builders.IVFIndex`), pure torch, for when faiss is not installed.
+  (:class:`~torchrl_mcnn.memories.ivf.IVFIndex`), pure torch, for when faiss is not installed.
 
 The approximate indices tune their search effort (``nprobe``, ``efSearch``) when they are built
 so that the recall of the nearest neighbour reaches ``target_recall`` (0.99 by default) on
@@ -23,11 +23,11 @@ optimistic (see :class:`ApproximateIndex`); :meth:`ApproximateIndex.tune` re-tun
 for a single query even on unstructured 45-D data, see ``benchmarks/README.md``) and faiss above
 it when it is installed. :class:`IndexCache` keeps an index per base tensor and rebuilds it when the
 tensor changes (its identity, version counter, shape, dtype or device): it is how a
-:class:`~torchrl_mcnn.memory_bank.MemoryBank` keeps its index fresh.
+:class:`~torchrl_mcnn.memories.bank.MemoryBank` keeps its index fresh.
 
 Examples:
     >>> import torch
-    >>> from torchrl_mcnn.search import make_index
+    >>> from torchrl_mcnn.memories.search import make_index
     >>> g = torch.Generator().manual_seed(0)
     >>> base = torch.randn(1000, 4, generator=g)
     >>> index = make_index("exact")
@@ -124,7 +124,7 @@ def exact_nearest(
 ) -> torch.Tensor:
     """Index of the exact nearest row of ``base`` for each query (L2): a faster exact 1-NN search.
 
-    The same ranking as :func:`~torchrl_mcnn.memory_bank.nearest_neighbors` with ``k = 1``
+    The same ranking as :func:`~torchrl_mcnn.memories.bank.nearest_neighbors` with ``k = 1``
     (``|m|^2 - 2 q.m`` by ``addmm``, first index of the minimum), computed differently:
 
     * tiles of ``block_rows`` queries x ``tile_elements / block_rows`` base points, so that the
@@ -150,7 +150,7 @@ def exact_nearest(
 
     Examples:
         >>> import torch
-        >>> from torchrl_mcnn.memory_bank import nearest_neighbors
+        >>> from torchrl_mcnn.memories.bank import nearest_neighbors
         >>> g = torch.Generator().manual_seed(0)
         >>> base, q = torch.randn(5000, 8, generator=g), torch.randn(300, 8, generator=g)
         >>> torch.equal(exact_nearest(q, base), nearest_neighbors(q, base, 1)[0].squeeze(1))
@@ -214,7 +214,7 @@ def exact_knn(
 
     Examples:
         >>> import torch
-        >>> from torchrl_mcnn.memory_bank import nearest_neighbors
+        >>> from torchrl_mcnn.memories.bank import nearest_neighbors
         >>> g = torch.Generator().manual_seed(0)
         >>> base, q = torch.randn(5000, 8, generator=g), torch.randn(300, 8, generator=g)
         >>> torch.equal(exact_knn(q, base, 3), nearest_neighbors(q, base, 3)[0])
@@ -655,7 +655,7 @@ class FaissIndex(ApproximateIndex):
 
     Examples:
         >>> import torch
-        >>> from torchrl_mcnn.memory_bank import nearest_neighbors
+        >>> from torchrl_mcnn.memories.bank import nearest_neighbors
         >>> g = torch.Generator().manual_seed(0)
         >>> base, q = torch.randn(5000, 8, generator=g), torch.randn(500, 8, generator=g)
         >>> # FaissIndex() needs `pip install faiss-cpu`; the pure-torch IVF stands in without it
@@ -795,7 +795,7 @@ class TorchIVFIndex(ApproximateIndex):
 
     Examples:
         >>> import torch
-        >>> from torchrl_mcnn.memory_bank import nearest_neighbors
+        >>> from torchrl_mcnn.memories.bank import nearest_neighbors
         >>> g = torch.Generator().manual_seed(0)
         >>> base, q = torch.randn(5000, 8, generator=g), torch.randn(500, 8, generator=g)
         >>> index = TorchIVFIndex()
@@ -842,7 +842,7 @@ class TorchIVFIndex(ApproximateIndex):
         self._nprobe = int(max(1, min(value, self._ivf.nlist)))
 
     def _build(self, base: torch.Tensor) -> None:
-        from torchrl_mcnn.builders import IVFIndex
+        from torchrl_mcnn.memories.ivf import IVFIndex
 
         cpu = base.to("cpu")
         nlist = max(1, min(self.nlist or _default_nlist(cpu.shape[0]), cpu.shape[0]))

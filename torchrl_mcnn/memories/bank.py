@@ -2,7 +2,7 @@
 
 Examples:
     >>> import torch
-    >>> from torchrl_mcnn.memory_bank import MemoryBank
+    >>> from torchrl_mcnn.memories.bank import MemoryBank
     >>> obs = torch.tensor([[0.0, 0.0], [1.0, 1.0], [4.0, 0.0]])
     >>> act = torch.tensor([[-1.0], [0.0], [1.0]])
     >>> bank = MemoryBank.from_tensors(obs, act)
@@ -132,7 +132,7 @@ class MemoryBank(nn.Module):
     place, so a loss that holds a functional copy of the bank (``BCLoss``, :class:`MCNNLoss`)
     sees them. A new size must reallocate: a copy made before that is then *stale*, and a lookup
     through it raises (its ``size`` buffer, shared in place, no longer matches its
-    ``observations``); :class:`~torchrl_mcnn.loss.MCNNLoss` re-points its copy by itself.
+    ``observations``); :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` re-points its copy by itself.
 
     Args:
         obs_dim: observation size ``D`` (for an empty bank, e.g. before ``load_state_dict``).
@@ -204,7 +204,7 @@ class MemoryBank(nn.Module):
         Args:
             state_dict: a mapping holding ``{prefix}observations``, ``actions``, ``indices``, ``loc``,
                 ``scale`` (and ``_extra_state`` with the distance space, when saved by this version).
-            prefix: e.g. ``"module.0.memory_bank."`` for an :class:`~torchrl_mcnn.actor.MCNNActor`'s.
+            prefix: e.g. ``"module.0.memory_bank."`` for an :class:`~torchrl_mcnn.modules.mcnn.MCNNActor`'s.
 
         Raises:
             KeyError: naming the missing key.
@@ -310,7 +310,7 @@ class MemoryBank(nn.Module):
     def set_search_backend(self, backend: str = "exact", **options) -> None:
         """How lookups search: ``"exact"`` (default), ``"faiss"`` / ``"ivf"`` (approximate, for large banks) or ``"auto"``.
 
-        See :mod:`torchrl_mcnn.search` (recall, speed and the size above which ``"auto"`` leaves the
+        See :mod:`torchrl_mcnn.memories.search` (recall, speed and the size above which ``"auto"`` leaves the
         exact search). An approximate index is derived state like the others: it is rebuilt whenever
         the search tensors change. Keep approximate backends for evaluation and the transform; a loss
         swaps tensors in at every step, which would rebuild the index each time.
@@ -318,7 +318,7 @@ class MemoryBank(nn.Module):
         Raises:
             ValueError: for an unknown backend; ImportError (naming ``faiss-cpu``) if faiss is missing.
         """
-        from torchrl_mcnn.search import IndexCache, make_index
+        from torchrl_mcnn.memories.search import IndexCache, make_index
 
         make_index(backend, num_points=0, **options)  # validates the name and the options now, not at first lookup
         self.search_backend = backend

@@ -25,7 +25,7 @@
 
 Examples:
     >>> from torchrl.envs.utils import check_env_specs
-    >>> from torchrl_mcnn.envs import make_env
+    >>> from torchrl_mcnn.envs.factory import make_env
     >>> env = make_env("pointmaze-umaze", seed=0)
     >>> env.observation_spec["observation"].shape
     torch.Size([8])

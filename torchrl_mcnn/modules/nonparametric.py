@@ -2,12 +2,12 @@
 
 Both read ``observation`` and write ``action`` (and the nearest-neighbour diagnostics under
 ``("memory", ...)``), so recipes evaluate every method the same way. The MLP-BC baseline is
-:class:`~torchrl_mcnn.actor.MLPBCActor`.
+:class:`~torchrl_mcnn.modules.mlp.MLPBCActor`.
 
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from torchrl_mcnn.baselines import NearestNeighborActor, VINNActor
+    >>> from torchrl_mcnn.modules.nonparametric import NearestNeighborActor, VINNActor
     >>> obs, act = torch.randn(50, 3), torch.rand(50, 2)
     >>> nn1 = NearestNeighborActor(obs, act)
     >>> torch.equal(nn1(TensorDict({"observation": obs[:5]}, [5]))["action"], act[:5])
@@ -24,8 +24,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_mcnn.actor import memory_key_path
-from torchrl_mcnn.memory_bank import MemoryBank
+from torchrl_mcnn.memories.bank import MemoryBank
+from torchrl_mcnn.modules.mcnn import memory_key_path
 
 __all__ = ["NearestNeighborActor", "VINNActor"]
 
