@@ -1,4 +1,4 @@
-"""Input and action normalization of the networks: :func:`input_normalization`, :class:`ObservationScaler`, :class:`ActionScaler`.
+"""Input and action normalization of the networks: :func:`input_normalization`, :class:`ObservationScaler` (torchrl's ``ObservationNorm`` plus a clip), :class:`ActionScaler`.
 """
 
 from __future__ import annotations
@@ -7,10 +7,9 @@ import math
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.envs import ObservationNorm
 
 from torchrl_mcnn.functional import (
     check_real,
@@ -121,10 +120,16 @@ def input_normalization(
     return loc, std.clamp_min(eps), (float(clip) if kind == "zscore_clip" else None)
 
 
-class ObservationScaler(TensorDictModuleBase):
-    """Writes the network's input ``clamp((obs - loc) / scale, -clip, clip)``.
+class ObservationScaler(ObservationNorm):
+    """torchrl's ``ObservationNorm(loc, scale, standard_normal=True)`` with an optional clip: ``clamp((obs - loc) / scale, -clip, clip)``.
 
-    ``loc``, ``scale`` and ``clip`` are buffers (saved with the weights; ``clip = inf`` is no clip).
+    The z-scoring is torchrl's; this subclass adds what ``ObservationNorm`` lacks: the clip of
+    ``input_norm="zscore_clip"``, :meth:`set_stats` (in-place, so losses holding functional copies
+    see new stats), and a shape check that names the key instead of broadcasting. It works as a
+    module of a ``TensorDictSequential`` actor (``forward``) and as an env transform.
+
+    ``loc``, ``scale`` and ``clip`` are buffers (saved with the weights; ``clip = inf`` is no clip);
+    ``standard_normal`` is not saved (always ``True``), so the state-dict keys are ``loc``, ``scale``, ``clip``.
 
     Args:
         loc: ``(D,)`` mean.
@@ -132,6 +137,13 @@ class ObservationScaler(TensorDictModuleBase):
         in_key: observation key.
         out_key: where the normalized observation goes.
         clip: optional bound on the normalized values.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> scaler = ObservationScaler(torch.tensor([1.0, 0.0]), torch.tensor([2.0, 0.1]), clip=5.0)
+        >>> scaler(TensorDict({"observation": torch.tensor([[3.0, 1.0]])}, [1]))["mcnn", "observation"]
+        tensor([[1., 5.]])
     """
 
     def __init__(
@@ -142,32 +154,34 @@ class ObservationScaler(TensorDictModuleBase):
         out_key: NestedKey = ("mcnn", "observation"),
         clip: float | None = None,
     ):
-        super().__init__()
-        self.register_buffer("loc", loc.detach().clone())
-        self.register_buffer("scale", scale.detach().clone())
+        loc, scale = torch.as_tensor(loc).detach().clone(), torch.as_tensor(scale).detach().clone()
+        if loc.ndim != 1 or scale.shape != loc.shape:
+            raise ValueError(
+                f"ObservationScaler: loc and scale must both be (D,), got {tuple(loc.shape)} and {tuple(scale.shape)}."
+            )
+        super().__init__(loc, scale, in_keys=[in_key], out_keys=[out_key], standard_normal=True)
+        # always standard_normal: not saved, so the saved keys (loc, scale, clip) are those of earlier versions
+        self.register_buffer("standard_normal", torch.tensor(True), persistent=False)
         clip = math.inf if clip is None else check_real("clip", clip, low=0.0, low_inclusive=False)
         self.register_buffer("clip", torch.tensor(clip, dtype=self.loc.dtype))
-        self.in_keys = [in_key]
-        self.out_keys = [out_key]
 
     def set_stats(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
         """Updates loc/scale in place (visible to losses holding functional copies)."""
-        if loc.shape != self.loc.shape:
+        if loc.shape != self.loc.shape or scale.shape != self.scale.shape:
             raise ValueError(
-                f"ObservationScaler: new loc has shape {tuple(loc.shape)}, the actor was built for "
-                f"{tuple(self.loc.shape)}; build a new actor for a different observation size."
+                f"ObservationScaler: new loc/scale have shapes {tuple(loc.shape)}/{tuple(scale.shape)}, the actor "
+                f"was built for {tuple(self.loc.shape)}; build a new actor for a different observation size."
             )
-        self.loc.copy_(loc)
-        self.scale.copy_(scale)
+        with torch.no_grad():
+            self.loc.copy_(loc)
+            self.scale.copy_(scale)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs = tensordict.get(self.in_keys[0])
-        if obs.shape[-1] != self.loc.shape[-1]:
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.shape[-1:] != self.loc.shape:
             raise ValueError(
                 f"{self.in_keys[0]!r} has shape {tuple(obs.shape)}, expected (*batch, {self.loc.shape[-1]})."
             )
-        x = (obs - self.loc) / self.scale
+        x = super()._apply_transform(obs)
         if torch.isfinite(self.clip):
             x = x.clamp(-self.clip, self.clip)
-        tensordict.set(self.out_keys[0], x)
-        return tensordict
+        return x
