@@ -591,9 +591,10 @@ class GracefulExit:
         return False
 
 
-# Why not torchrl.checkpoint.Checkpoint (torchrl 0.14.1): it writes a directory or ZIP tree with a manifest, not the
-# single documented ``checkpoint.pt`` users and tools read, and adds nothing we lack here (weights-only loading and an
-# atomic os.replace); its GlobalRNGState, which stores every RNG as tensors and plain values, is used as is.
+# Why not torchrl.checkpoint.Checkpoint (torchrl 0.14.1): its save publishes in two renames (old -> backup, new ->
+# path) and deletes the backup in a `finally`, so a Ctrl-C between them loses the previous checkpoint too (checked in
+# tests/test_shipped_parts.py); ours is one fsynced os.replace. It also writes a ZIP/directory tree, not the single
+# weights-only ``checkpoint.pt`` users and tools read. Its GlobalRNGState (every RNG as tensors and plain values) is used.
 CHECKPOINT_FORMAT = 2  # 1: pickled numpy RNG state (needs weights_only=False, refused now); 2: weights-only
 _CHECKPOINT_KEYS = ("format", "step", "policy", "loss", "optim", "rng", "history")
 
@@ -856,11 +857,11 @@ def make_variant(bc_actor: MLPBCActor, observations: torch.Tensor, actions: torc
 
     from torchrl_mcnn.memories.bank import MemoryBank
 
-    scaler, net, head = bc_actor.module
+    scaler, net, _ = bc_actor.module
     clip = float(scaler.clip) if torch.isfinite(scaler.clip) else None
     bank = MemoryBank.from_tensors(observations, actions)
     return MCNNActor(
-        bank, copy.deepcopy(net.module), action_low=head.action_scaler.low, action_high=head.action_scaler.high,
+        bank, copy.deepcopy(net.module), action_low=bc_actor.action_low, action_high=bc_actor.action_high,
         lamda=lamda, lipschitz=1.0, squash="tanh", k=min(int(k), bank.num_memories), kernel_temperature=temperature,
         input_loc=scaler.loc, input_scale=scaler.scale, input_clip=clip,
     )

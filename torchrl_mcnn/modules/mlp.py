@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import MLP
+from torchrl.modules import MLP, TanhModule
 
 from torchrl_mcnn.functional import (
     SquashName,
@@ -46,7 +46,7 @@ def _wrap_backbone(
 
 
 class MLPBCActor(TensorDictSequential):
-    """The MLP-BC baseline: the same z-scored MLP with a tanh head, and no memories.
+    """The MLP-BC baseline: the same z-scored MLP with a tanh head (torchrl's ``TanhModule``), and no memories.
 
     Args:
         loc: ``(D,)`` input mean (see :func:`input_normalization`: zeros for no normalization).
@@ -89,8 +89,50 @@ class MLPBCActor(TensorDictSequential):
             torch.as_tensor(loc), torch.as_tensor(scale), in_key=in_key, out_key=norm_key, clip=input_clip
         )
         net = _wrap_backbone(backbone, scaler_obs.loc.shape[-1], action_dim, num_cells, norm_key, raw_key)
-        head_module = _SquashHead(scaler, head, net.out_keys[0], out_key)
+        if head == "tanh":
+            # torchrl's TanhModule: low + (high - low) (tanh(x) + 1) / 2, the bounds checked by ActionScaler first
+            head_module = TanhModule([net.out_keys[0]], [out_key], low=scaler.low, high=scaler.high)
+        elif head == "hard":
+            # TanhModule has no clamp head (its clamp=True only keeps tanh off +-1): ours for "hard"
+            head_module = _SquashHead(scaler, head, net.out_keys[0], out_key)
+        else:
+            raise ValueError(f"MLPBCActor: head must be 'tanh' or 'hard', got {head!r}.")
         super().__init__(scaler_obs, net, head_module)
+        self._register_load_state_dict_pre_hook(_rename_old_head_keys, with_module=True)
+
+    @property
+    def action_low(self) -> torch.Tensor:
+        """The lower action bounds (env units)."""
+        return _head_bounds(self.module[2])[0]
+
+    @property
+    def action_high(self) -> torch.Tensor:
+        """The upper action bounds (env units)."""
+        return _head_bounds(self.module[2])[1]
+
+
+def _head_bounds(head: TensorDictModuleBase) -> tuple[torch.Tensor, torch.Tensor]:
+    if isinstance(head, TanhModule):
+        key = _tanh_buffer_prefix(head.out_keys[0])
+        return getattr(head, f"{key}_low"), getattr(head, f"{key}_high")
+    return head.action_scaler.low, head.action_scaler.high
+
+
+def _tanh_buffer_prefix(out_key: NestedKey) -> str:
+    # how TanhModule names its bound buffers
+    return out_key if isinstance(out_key, str) else "_".join(out_key)
+
+
+def _rename_old_head_keys(module: MLPBCActor, state_dict, prefix, *args) -> None:
+    """Loads checkpoints written before the tanh head was torchrl's TanhModule (``module.2.action_scaler.*``)."""
+    head = module.module[2]
+    if not isinstance(head, TanhModule):
+        return
+    key = _tanh_buffer_prefix(head.out_keys[0])
+    for bound in ("low", "high"):
+        old = f"{prefix}module.2.action_scaler.{bound}"
+        if old in state_dict:
+            state_dict[f"{prefix}module.2.{key}_{bound}"] = state_dict.pop(old)
 
 
 class _SquashHead(TensorDictModuleBase):
