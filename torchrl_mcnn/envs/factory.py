@@ -1,13 +1,14 @@
 """Evaluation environments: TorchRL ``GymEnv`` set up the way the datasets were recorded.
 
 :func:`make_env` builds a :class:`~torchrl.envs.TransformedEnv` around
-``GymEnv(task.env_id, **task.env_kwargs)`` with:
+``gymnasium.make(task.env_id, **task.env_kwargs)`` (torchrl's ``GymWrapper``) with:
 
-* :class:`FlattenObservation` for dict observations (PointMaze's ``achieved_goal``,
+* gymnasium's ``FlattenObservation`` wrapper for dict observations (PointMaze's ``achieved_goal``,
   ``desired_goal`` and ``observation``): the entries are concatenated, in the sorted-key order of
-  :func:`torchrl_mcnn.data.flatten.obs_key_order`, into one float32 ``"observation"``. This is the
-  layout the dataset loader uses, so a policy trained on the dataset reads the same numbers here.
-* :class:`~torchrl.envs.transforms.DoubleToFloat` for float64 array observations (Adroit).
+  :func:`torchrl_mcnn.data.flatten.obs_key_order` (gymnasium's ``Dict`` spaces sort their keys), into
+  one ``"observation"``. This is the layout the dataset loader uses, so a policy trained on the
+  dataset reads the same numbers here.
+* :class:`~torchrl.envs.transforms.DoubleToFloat` for float64 observations (Adroit, and the flat dicts).
 * :class:`~torchrl.envs.transforms.StepCounter` with ``max_steps=task.horizon``: episodes are truncated
   at D4RL's horizon (pen 100 steps although gymnasium-robotics registers ``AdroitHandPen-v1`` with
   200; door, hammer and relocate 200; PointMaze as in :mod:`torchrl_mcnn.tasks`). The gymnasium
@@ -47,7 +48,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import DoubleToFloat, StepCounter, Transform, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
-from torchrl.envs.libs.gym import GymEnv
+from torchrl.envs.libs.gym import GymWrapper
 
 from torchrl_mcnn.tasks import TaskSpec, get_task
 
@@ -122,7 +123,12 @@ def _leaf_keys(spec: Composite, prefix: tuple[str, ...] = ()) -> list[NestedKey]
 
 
 class FlattenObservation(Transform):
-    """Concatenates several observation entries into one float32 vector.
+    """Concatenates several observation entries of a TensorDict into one float32 vector.
+
+    :func:`make_env` flattens with gymnasium's ``FlattenObservation`` wrapper; this transform is for
+    TensorDicts (offline batches, other envs). Kept because gymnasium's wraps a gym env, not a
+    TensorDict, and torchrl's ``CatTensors`` neither flattens multi-dimensional entries, casts to
+    float32, keeps the bounds in the spec nor names a missing key.
 
     Each entry is flattened over its non-batch dimensions (C order) and the pieces are
     concatenated in the order of ``in_keys``. Use :meth:`from_spec` to get the dataset's order
@@ -386,27 +392,24 @@ def make_env(
     horizon = int(kwargs.pop("max_episode_steps", spec.horizon))
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
+    if from_pixels:
+        kwargs.setdefault("render_mode", "rgb_array")  # as GymEnv(from_pixels=True) sets it
     if from_pixels or render_mode in ("rgb_array", "depth_array"):
         use_headless_gl()
     _register_gym_envs()
-    base = GymEnv(
-        spec.env_id,
-        device=device,
-        from_pixels=from_pixels,
-        pixels_only=False,
-        max_episode_steps=horizon,
-        **kwargs,
-    )
-    raw_obs_spec = base.observation_spec.clone()
+    import gymnasium
+
+    gym_env = gymnasium.make(spec.env_id, max_episode_steps=horizon, disable_env_checker=True, **kwargs)
+    dict_obs = isinstance(gym_env.observation_space, gymnasium.spaces.Dict)
+    if dict_obs:
+        # gymnasium's own flattening (Dict spaces keep their keys sorted, nested Dicts depth-first): the order
+        # of torchrl_mcnn.data.flatten.flatten_obs_dict, checked equal on stored PointMaze and Kitchen rows
+        gym_env = gymnasium.wrappers.FlattenObservation(gym_env)
+    base = GymWrapper(gym_env, device=device, from_pixels=from_pixels, pixels_only=False)
     base.set_info_dict_reader(SubtaskInfoReader() if _is_kitchen(base._env) else SuccessInfoReader())
 
     transforms: list[Transform] = []
-    obs_keys = [k for k in raw_obs_spec.keys() if k != "pixels"]
-    dict_obs = obs_keys != ["observation"] or isinstance(raw_obs_spec.get("observation", None), Composite)
-    if dict_obs:
-        flat_spec = Composite({k: raw_obs_spec[k] for k in obs_keys}, shape=raw_obs_spec.shape)
-        transforms.append(FlattenObservation.from_spec(flat_spec, out_key="observation"))
-    elif raw_obs_spec["observation"].dtype != torch.float32:
+    if base.observation_spec["observation"].dtype != torch.float32:
         transforms.append(DoubleToFloat(in_keys=["observation"]))
     transforms.append(StepCounter(max_steps=horizon))
     env = TransformedEnv(base)
