@@ -220,22 +220,51 @@ def get_task(name: str) -> TaskSpec:
         ) from None
 
 
-def normalized_score(task: str | TaskSpec, returns, ref_min: float | None = None, ref_max: float | None = None):
+def normalized_score(
+    task: str | TaskSpec, returns, ref_min: float | None = None, ref_max: float | None = None, *, dataset=None
+):
     """D4RL normalized score ``100 * (R - min) / (max - min)``.
 
-    Works on a float, a numpy array or a tensor. ``ref_min``/``ref_max`` override the
-    task's references (PointMaze references are measured when the dataset is built).
+    With ``dataset`` (a ``MinariDataset`` whose metadata holds ``ref_min_score``/``ref_max_score``)
+    this is ``100 * minari.get_normalized_score(dataset, returns)``. Without one, the task's
+    references (or ``ref_min``/``ref_max``) are used: kept because minari's needs a dataset object,
+    and an evaluation of a task (D4RL's Adroit and Kitchen constants) has none. Works on a float, a
+    numpy array or a tensor.
 
     Raises:
-        ValueError: if the task has no reference scores and none are given.
+        ValueError: if the task (or the dataset) has no reference scores and none are given, if
+            ``ref_min``/``ref_max`` are given with a ``dataset`` that disagrees, or if they are equal.
+
+    Examples:
+        >>> normalized_score("pen-expert", 3076.8331017826877)
+        100.0
     """
     spec = task if isinstance(task, TaskSpec) else get_task(task)
+    if dataset is not None:
+        meta = dataset.storage.metadata
+        lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
+        if lo is None or hi is None:
+            raise ValueError(
+                f"normalized_score: dataset {dataset.spec.dataset_id!r} has no ref_min_score/ref_max_score in its "
+                "metadata; pass ref_min and ref_max instead of the dataset."
+            )
+        for name, given, stored in (("ref_min", ref_min, lo), ("ref_max", ref_max, hi)):
+            if given is not None and float(given) != float(stored):
+                raise ValueError(
+                    f"normalized_score: {name}={given} but dataset {dataset.spec.dataset_id!r} stores {stored}; "
+                    "pass one or the other."
+                )
+        if hi == lo:
+            raise ValueError(f"Reference scores of {dataset.spec.dataset_id!r} are equal ({lo}); cannot normalize.")
+        from minari import get_normalized_score
+
+        return 100.0 * get_normalized_score(dataset, returns)
     lo = spec.ref_min_score if ref_min is None else ref_min
     hi = spec.ref_max_score if ref_max is None else ref_max
     if lo is None or hi is None:
         raise ValueError(
             f"Task {spec.name!r} has no reference scores; pass ref_min and ref_max (they are stored in the "
-            f"dataset's metadata as ref_min_score / ref_max_score)."
+            f"dataset's metadata as ref_min_score / ref_max_score), or the dataset."
         )
     if hi == lo:
         raise ValueError(f"Reference scores for {spec.name!r} are equal ({lo}); cannot normalize.")
