@@ -17,17 +17,30 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 from collections.abc import Mapping
 from typing import Literal, NamedTuple
 
 import torch
 from torch import nn
 
-__all__ = ["MemoryBank", "MemoryMatch", "DistanceSpace", "nearest_neighbors", "load_or_restore"]
+__all__ = [
+    "DistanceSpace",
+    "EpisodeFilter",
+    "Eviction",
+    "MemoryBank",
+    "MemoryMatch",
+    "load_or_restore",
+    "nearest_neighbors",
+]
 
 logger = logging.getLogger(__name__)
 
 DistanceSpace = Literal["normalized", "raw"]
+Eviction = Literal["fifo", "lowest_return"]
+
+#: Scalar buffers of a growing bank (see ``MemoryBank.set_capacity``).
+_GROWTH = ("num_filled", "num_offline", "cursor")
 
 #: Elements of the (chunk, M) score block computed at once (16 MB in float32): bounds memory on
 #: large batches while keeping each block's matmul large enough to run at full speed.
@@ -177,6 +190,15 @@ class MemoryBank(nn.Module):
         self.register_buffer("search_sq_norms", torch.zeros(0), persistent=False)
         # M, written in place on every resize so that a stale functional copy can tell
         self.register_buffer("size", torch.zeros((), dtype=torch.long), persistent=False)
+        # growth (see :meth:`set_capacity` / :meth:`add`): rows [0, num_filled) are memories, the first
+        # num_offline of them never evicted; cursor is the next online slot (FIFO), returns rank online
+        # memories for the "lowest_return" rule. Buffers, so weight syncs and loss copies carry them.
+        for name in _GROWTH:
+            self.register_buffer(name, torch.zeros((), dtype=torch.long))
+        self.register_buffer("returns", torch.zeros(0))
+        self.eviction: Eviction = "fifo"
+        self.fixed_capacity = False
+        self._view_cache: tuple | None = None
         self._derived_key: tuple | None = None
         self._refresh()
 
@@ -293,19 +315,210 @@ class MemoryBank(nn.Module):
         problem = _state_problem(state)
         if problem:
             raise ValueError(f"set_memories: {problem}")
-        self._assign_state(state)
+        rows = m
+        if self.fixed_capacity:
+            rows = self.observations.shape[0]
+            if m > rows:
+                raise ValueError(
+                    f"set_memories: {m} memories do not fit the bank's fixed capacity of {rows}; raise it first "
+                    f"with `bank.set_capacity({m})` (a resize: rebuild losses and collectors afterwards)."
+                )
+            state = _padded(state, rows)
+        self._assign_state(state, filled=m, offline=m)
         logger.debug("MemoryBank: set %d memories of dim %d", m, d)
 
-    def _assign_state(self, state: Mapping[str, torch.Tensor]) -> None:
+    def _assign_state(
+        self, state: Mapping[str, torch.Tensor], filled: int, offline: int, cursor: int = 0,
+        returns: torch.Tensor | None = None,
+    ) -> None:
         """Writes validated state: in place where shapes and dtypes match (shared copies see it)."""
+        rows = state["observations"].shape[0]
+        if returns is None:
+            returns = torch.zeros(rows, dtype=state["observations"].dtype, device=state["observations"].device)
+        state = {**state, "returns": returns}
         with torch.no_grad():
-            for name in self._STATE:
+            for name in (*self._STATE, "returns"):
                 current, new = getattr(self, name), state[name]
                 if current.shape == new.shape and current.dtype == new.dtype and current.device == new.device:
                     current.copy_(new)
                 else:
                     setattr(self, name, new.clone())
+            for name, value in zip(_GROWTH, (filled, offline, cursor), strict=True):
+                getattr(self, name).fill_(value)
         self._refresh(force=True)
+
+    # ------------------------------------------------------------------ growth
+    @property
+    def capacity(self) -> int:
+        """Rows of storage: the most memories the bank can hold without reallocating."""
+        return self.observations.shape[0]
+
+    def memories(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(observations, actions, indices)`` of the memories (views of the filled rows; no padding)."""
+        n = self.num_memories
+        return self.observations[:n], self.actions[:n], self.indices[:n]
+
+    def set_capacity(self, capacity: int, *, eviction: Eviction = "fifo") -> None:
+        """Preallocates storage for ``capacity`` memories so that :meth:`add` never reallocates.
+
+        The memories held now become *offline* memories: they are never evicted. Storage rows past
+        the memories are padding (copies of memory 0, index ``-1``) that no search ever returns.
+        Call it once, before building losses or collectors: it is a resize (copies made before it
+        are stale and raise). Afterwards every :meth:`add` and every same-or-smaller
+        :meth:`set_memories` writes in place, so a loss's functional copy, a ``MemoryTransform``
+        sharing the bank and collector policies after ``update_policy_weights_()`` (whose shared
+        weights have a fixed size) all see the new memories.
+
+        Args:
+            capacity: storage rows, ``>=`` the memories held now.
+            eviction: when the bank is full, :meth:`add` overwrites online memories only:
+                ``"fifo"`` the oldest ones, ``"lowest_return"`` those with the lowest ``returns``.
+
+        Raises:
+            RuntimeError: if the bank is empty. ValueError: for a capacity below the memories held
+            (the offline ones included) or an unknown eviction rule.
+
+        Examples:
+            >>> import torch
+            >>> bank = MemoryBank.from_tensors(torch.randn(4, 2), torch.zeros(4, 1))
+            >>> bank.set_capacity(7)  # the 4 memories become offline ones; 3 online slots
+            >>> bank.add(torch.randn(2, 2), torch.ones(2, 1)).tolist()
+            [4, 5]
+            >>> bank.add(torch.randn(2, 2), torch.ones(2, 1)).tolist()  # the free slot, then the oldest online one
+            [6, 4]
+            >>> bank.num_memories, bank.capacity
+            (7, 7)
+        """
+        if not self.is_built:
+            raise RuntimeError("set_capacity: the bank is empty; build it first (build_memories / set_memories).")
+        if isinstance(capacity, bool) or not isinstance(capacity, int):
+            raise TypeError(f"set_capacity: capacity must be an int, got {capacity!r}.")
+        if eviction not in ("fifo", "lowest_return"):
+            raise ValueError(f"set_capacity: eviction must be 'fifo' or 'lowest_return', got {eviction!r}.")
+        n, off = self.num_memories, int(self.num_offline)
+        if capacity < off:
+            raise ValueError(
+                f"set_capacity: capacity={capacity} is below the {off} offline memories the bank holds (they are "
+                f"never evicted); pass capacity >= {off}."
+            )
+        if capacity < n:
+            raise ValueError(
+                f"set_capacity: capacity={capacity} is below the {n} memories the bank holds ({n - off} online); "
+                f"pass capacity >= {n} or rebuild the memories with set_memories."
+            )
+        obs, act, idx = (t.clone() for t in self.memories())
+        returns = self.returns[:n].clone()
+        if n > off:  # online memories in age order (oldest first), so FIFO goes on where it was
+            order = torch.cat([torch.arange(off), off + (int(self.cursor) + torch.arange(n - off)) % (n - off)])
+            if n < self.capacity:
+                order = torch.arange(n)
+            order = order.to(obs.device)
+            obs, act, idx, returns = obs[order], act[order], idx[order], returns[order]
+        state = _padded(
+            {"observations": obs, "actions": act, "indices": idx, "loc": self.loc.clone(), "scale": self.scale.clone()},
+            capacity,
+        )
+        online_cap = capacity - off
+        self.fixed_capacity, self.eviction = True, eviction
+        self._view_cache = None
+        self._assign_state(
+            state, filled=n, offline=off, cursor=(n - off) % online_cap if online_cap else 0,
+            returns=torch.cat([returns, returns.new_zeros(capacity - n)]),
+        )
+
+    def add(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        *,
+        returns: torch.Tensor | float | None = None,
+        indices: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Adds memories in place (online experience); the search state is updated before it returns.
+
+        Only the added rows are written (and their z-scored copies and norms), so it costs
+        ``O(k D)``, not a rebuild; the normalization ``loc``/``scale`` stays the offline one.
+        When the bank is full, online memories are evicted by the rule given to
+        :meth:`set_capacity`; offline memories never are.
+
+        Args:
+            observations: ``(k, D)`` raw observations.
+            actions: ``(k, A)`` actions (env units; an actor checks its bounds in
+                :meth:`~torchrl_mcnn.modules.mcnn.MCNNActor.add_memories`).
+            returns: ``(k,)`` (or a number) ranking the new memories for ``"lowest_return"``,
+                e.g. the return of the episode each transition came from. Default 0.
+            indices: ``(k,)`` int64 provenance (e.g. replay-buffer rows); default ``-1``.
+
+        Returns:
+            The ``(k,)`` storage rows written.
+
+        Raises:
+            RuntimeError: if :meth:`set_capacity` was not called (the storage would have to grow,
+                leaving every copy of the bank stale) or the bank is empty.
+            ValueError: on wrong shapes, NaN/inf values, or more rows than the online capacity.
+        """
+        if not self.is_built:
+            raise RuntimeError("MemoryBank.add: the bank is empty; build the offline memories first.")
+        if not self.fixed_capacity:
+            raise RuntimeError(
+                f"MemoryBank.add: the bank has no fixed capacity; call `bank.set_capacity(C)` once (C >= "
+                f"{self.num_memories}), before building losses and collectors, so that growth happens in place."
+            )
+        d, a = self.obs_dim, self.action_dim
+        if not isinstance(observations, torch.Tensor) or not isinstance(actions, torch.Tensor):
+            raise TypeError("MemoryBank.add: observations and actions must be torch.Tensors.")
+        if observations.ndim != 2 or observations.shape[1] != d:
+            raise ValueError(f"MemoryBank.add: observations have shape {tuple(observations.shape)}, expected (k, {d}).")
+        k = observations.shape[0]
+        if actions.shape != (k, a):
+            raise ValueError(f"MemoryBank.add: actions have shape {tuple(actions.shape)}, expected ({k}, {a}).")
+        dev, dtype = self.observations.device, self.observations.dtype
+        returns = torch.zeros(k) if returns is None else torch.as_tensor(returns, dtype=torch.float64)
+        if returns.ndim == 0:
+            returns = returns.expand(k)
+        if returns.shape != (k,):
+            raise ValueError(f"MemoryBank.add: returns have shape {tuple(returns.shape)}, expected ({k},).")
+        indices = torch.full((k,), -1, dtype=torch.long) if indices is None else torch.as_tensor(indices)
+        if indices.shape != (k,):
+            raise ValueError(f"MemoryBank.add: indices have shape {tuple(indices.shape)}, expected ({k},).")
+        for name, t in (("observations", observations), ("actions", actions), ("returns", returns)):
+            if not torch.isfinite(t).all():
+                row = int((~torch.isfinite(t)).reshape(k, -1).any(-1).nonzero()[0])
+                raise ValueError(f"MemoryBank.add: {name} contain NaN or inf (first at row {row}); add finite values.")
+        cap, off, n = self.capacity, int(self.num_offline), self.num_memories
+        online_cap = cap - off
+        if k > online_cap:
+            raise ValueError(
+                f"MemoryBank.add: {k} new memories but only {online_cap} online slots (capacity {cap} - {off} "
+                "offline); add fewer or raise the capacity."
+            )
+        if k == 0:
+            return torch.zeros(0, dtype=torch.long, device=dev)
+        if self.eviction == "fifo":
+            cursor = int(self.cursor)
+            slots = off + (cursor + torch.arange(k, device=dev)) % online_cap
+            new_cursor = (cursor + k) % online_cap
+        else:
+            free = torch.arange(n, min(cap, n + k), device=dev)
+            need = k - free.numel()
+            evict = self.returns[off:n].topk(need, largest=False).indices + off if need > 0 else free[:0]
+            slots, new_cursor = torch.cat([free, evict]), 0
+        obs = observations.detach().to(device=dev, dtype=dtype)
+        self._refresh()  # derived state of everything before this add (normally a no-op); the added rows below
+        with torch.no_grad():
+            self.observations.index_copy_(0, slots, obs)
+            self.actions.index_copy_(0, slots, actions.detach().to(device=dev, dtype=dtype))
+            self.indices.index_copy_(0, slots, indices.to(device=dev, dtype=torch.long))
+            self.returns.index_copy_(0, slots, returns.to(device=dev, dtype=self.returns.dtype))
+            self.num_filled.fill_(min(cap, n + k))
+            self.cursor.fill_(new_cursor)
+            normed = (obs - self.loc) / self.scale
+            self.normed_observations.index_copy_(0, slots, normed)
+            self.search_sq_norms.index_copy_(
+                0, slots, _sq_norms(normed if self.distance_space == "normalized" else obs)
+            )
+        self._derived_key = self._state_key()
+        return slots
 
     def set_search_backend(self, backend: str = "exact", **options) -> None:
         """How lookups search: ``"exact"`` (default), ``"faiss"`` / ``"ivf"`` (approximate, for large banks) or ``"auto"``.
@@ -364,11 +577,20 @@ class MemoryBank(nn.Module):
         self._derived_key = self._state_key()
 
     def _search_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(normed, search, search_sq)``, fresh (see :meth:`_refresh`)."""
+        """``(normed, search, search_sq)`` over the filled rows, fresh (see :meth:`_refresh`)."""
         self._refresh()
         normed = self.normed_observations
         search = normed if self.distance_space == "normalized" else self.observations
-        return normed, search, self.search_sq_norms
+        n = int(self.num_filled)
+        if n == normed.shape[0]:
+            return normed, search, self.search_sq_norms
+        tensors = (normed, search, self.search_sq_norms)
+        # the same view objects while nothing changes, so the IndexCache of an approximate backend
+        # (keyed on the tensor object and its version) keeps its index between lookups
+        key = (n, tuple((id(t), t.data_ptr(), t.shape) for t in tensors))
+        if self._view_cache is None or self._view_cache[0] != key:
+            self._view_cache = (key, tuple(t[:n] for t in tensors))
+        return self._view_cache[1]
 
     def _apply(self, fn, recurse: bool = True):
         out = super()._apply(fn, recurse)
@@ -376,12 +598,20 @@ class MemoryBank(nn.Module):
         return out
 
     def get_extra_state(self) -> dict:
-        return {"distance_space": self.distance_space, "search_backend": self.search_backend}
+        return {
+            "distance_space": self.distance_space, "search_backend": self.search_backend,
+            "fixed_capacity": self.fixed_capacity, "eviction": self.eviction,
+        }
 
     def set_extra_state(self, state) -> None:
         space = state.get("distance_space") if isinstance(state, Mapping) else None
         _check_distance_space(space)
         self.distance_space = space
+        self.fixed_capacity = bool(state.get("fixed_capacity", False))
+        eviction = state.get("eviction", "fifo")
+        if eviction not in ("fifo", "lowest_return"):
+            raise ValueError(f"MemoryBank: the saved eviction rule {eviction!r} is not 'fifo' or 'lowest_return'.")
+        self.eviction = eviction
         backend = state.get("search_backend", "exact")
         if backend != self.search_backend:  # options (e.g. calibration queries) are not saved: defaults
             self.set_search_backend(backend)
@@ -403,11 +633,24 @@ class MemoryBank(nn.Module):
             if problem:
                 error_msgs.append(f"MemoryBank at {prefix or '<root>'!r}: the saved bank is not valid: {problem}")
                 return
-            for name, value in present.items():
+            rows = present["observations"].shape[0]
+            growth = {name: state_dict.get(prefix + name) for name in (*_GROWTH, "returns")}
+            if all(v is None for v in growth.values()):  # a checkpoint of a version without growth
+                state_dict = dict(state_dict)
+                for name, value in zip(_GROWTH, (rows, rows, 0), strict=True):
+                    state_dict[prefix + name] = torch.tensor(value)
+                state_dict[prefix + "returns"] = torch.zeros(rows)
+                growth = {name: state_dict[prefix + name] for name in (*_GROWTH, "returns")}
+            problem = _growth_problem(growth, rows)
+            if problem:
+                error_msgs.append(f"MemoryBank at {prefix or '<root>'!r}: the saved bank is not valid: {problem}")
+                return
+            for name, value in (*present.items(), ("returns", growth["returns"])):
                 current = getattr(self, name)
                 if current.shape != value.shape:
                     setattr(self, name, torch.empty(value.shape, dtype=current.dtype, device=current.device))
         n_missing = len(missing_keys)
+        self._view_cache = None
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -423,7 +666,8 @@ class MemoryBank(nn.Module):
     # ------------------------------------------------------------------ properties
     @property
     def num_memories(self) -> int:
-        return self.observations.shape[0]
+        """Memories held (the filled rows; :attr:`capacity` rows of storage)."""
+        return int(self.num_filled)
 
     @property
     def obs_dim(self) -> int:
@@ -435,12 +679,13 @@ class MemoryBank(nn.Module):
 
     @property
     def is_built(self) -> bool:
-        return self.observations.shape[0] > 0
+        return self.num_memories > 0
 
     def extra_repr(self) -> str:
         return (
             f"num_memories={self.num_memories}, obs_dim={self.obs_dim}, action_dim={self.action_dim}, "
             f"distance_space={self.distance_space!r}"
+            + (f", capacity={self.capacity}, eviction={self.eviction!r}" if self.fixed_capacity else "")
         )
 
     # ------------------------------------------------------------------ lookup
@@ -457,7 +702,7 @@ class MemoryBank(nn.Module):
                 mismatched device, or NaN/inf values.
         """
         obs_buf = self.observations
-        if obs_buf.shape[0] == 0:
+        if self.num_memories == 0:
             raise RuntimeError(
                 "MemoryBank is empty: build it first, e.g. `bank = build_memories(obs, actions)`, "
                 "`actor.set_memories(bank)` or `MemoryTransform.init_memories(data)`."
@@ -536,6 +781,31 @@ def _check_distance_space(space) -> None:
         raise ValueError(f"distance_space must be 'normalized' or 'raw', got {space!r}.")
 
 
+def _padded(state: Mapping[str, torch.Tensor], rows: int) -> dict[str, torch.Tensor]:
+    """The state with ``rows`` storage rows: padding rows copy memory 0 (finite, in bounds), index -1."""
+    m = state["observations"].shape[0]
+    out = dict(state)
+    for name in ("observations", "actions"):
+        t = state[name]
+        out[name] = torch.cat([t, t[:1].expand(rows - m, t.shape[1])])
+    out["indices"] = torch.cat([state["indices"], state["indices"].new_full((rows - m,), -1)])
+    return out
+
+
+def _growth_problem(growth: Mapping[str, torch.Tensor | None], rows: int) -> str | None:
+    """What is wrong with the saved growth buffers of a bank of ``rows`` storage rows, or ``None``."""
+    if any(v is None for v in growth.values()):
+        return f"it lacks some of {[*_GROWTH, 'returns']} (saved and loaded together)"
+    filled, offline, cursor = (int(growth[n]) for n in _GROWTH)
+    if not 0 <= offline <= filled <= rows:
+        return f"num_offline={offline}, num_filled={filled} for {rows} rows (need 0 <= offline <= filled <= rows)"
+    if not 0 <= cursor < max(rows - offline, 1):
+        return f"cursor={cursor} outside [0, {max(rows - offline, 1)})"
+    if growth["returns"].shape != (rows,) or torch.isnan(growth["returns"]).any():
+        return f"returns have shape {tuple(growth['returns'].shape)} (expected ({rows},), no NaN)"
+    return None
+
+
 def _state_problem(state: Mapping[str, torch.Tensor], allow_empty: bool = False) -> str | None:
     """What is wrong with a bank state (shapes, finiteness, scale > 0), or ``None``."""
     obs, act, idx, loc, scale = (state[n] for n in MemoryBank._STATE)
@@ -575,3 +845,88 @@ def load_or_restore(module: nn.Module, load, state_dict, strict: bool = True, as
     except Exception:
         load(backup, strict=False)
         raise
+
+
+class EpisodeFilter:
+    """Which online episodes become memories: complete episodes whose return and success clear a bar.
+
+    Call it on collected transitions (a ``TensorDict`` with time as the last batch dimension, as
+    ``torchrl.collectors.Collector`` yields: ``(T,)`` or ``(n_envs, T)``). Episodes are cut at
+    ``done``; an episode still running at the end of the batch is left out (give whole episodes,
+    e.g. ``frames_per_batch`` a multiple of the episode length, or a replay buffer's episodes).
+    The counts of the last call are in :attr:`seen` and :attr:`kept`.
+
+    Args:
+        min_return: keep episodes whose summed reward is ``>= min_return`` (``None``: no bar).
+        require_success: keep only episodes where ``success_key`` is true at some step.
+        reward_key / done_key / success_key: where the per-step reward, done flag and success flag are.
+
+    Returns (of a call):
+        The kept transitions, flattened to ``(N,)``, with an extra ``"episode_return"`` entry ``(N,)``
+        (what :meth:`MemoryBank.add` takes as ``returns``).
+
+    Raises:
+        KeyError: naming a missing key. ValueError: on NaN/inf rewards.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> done = torch.tensor([0, 0, 1, 0, 1, 0], dtype=torch.bool).unsqueeze(-1)
+        >>> reward = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.5, 9.0]).unsqueeze(-1)
+        >>> data = TensorDict({"observation": torch.arange(6.0).unsqueeze(-1),
+        ...                    "next": {"reward": reward, "done": done}}, [6])
+        >>> kept = EpisodeFilter(min_return=2.0)(data)  # episodes: [0..2] (3.0), [3..4] (0.5), [5] (running)
+        >>> kept["observation"].squeeze(-1).tolist(), kept["episode_return"].tolist()
+        ([0.0, 1.0, 2.0], [3.0, 3.0, 3.0])
+    """
+
+    def __init__(
+        self,
+        min_return: float | None = None,
+        require_success: bool = False,
+        *,
+        reward_key=("next", "reward"),
+        done_key=("next", "done"),
+        success_key=("next", "success"),
+    ):
+        if min_return is not None and not math.isfinite(float(min_return)):
+            raise ValueError(f"EpisodeFilter: min_return must be finite or None, got {min_return!r}.")
+        self.min_return = None if min_return is None else float(min_return)
+        self.require_success = bool(require_success)
+        self.reward_key, self.done_key, self.success_key = reward_key, done_key, success_key
+        self.seen = 0
+        self.kept = 0
+
+    def _get(self, data, key):
+        if key not in data.keys(True, True):
+            raise KeyError(f"EpisodeFilter: no {key!r} entry in the data (keys: {sorted(map(str, data.keys(True, True)))}).")
+        value = data.get(key)
+        return value.reshape(*data.shape, -1).any(-1) if value.dtype == torch.bool else value.reshape(*data.shape, -1).sum(-1)
+
+    def __call__(self, data):
+        if data.ndim == 0:
+            raise ValueError("EpisodeFilter: the data has no batch dimension; pass transitions with time last.")
+        data = data.reshape(-1, data.shape[-1]) if data.ndim > 1 else data.unsqueeze(0)
+        reward, done = self._get(data, self.reward_key), self._get(data, self.done_key)
+        if not torch.isfinite(reward).all():
+            raise ValueError(f"EpisodeFilter: {self.reward_key!r} contains NaN or inf; clean the collected data.")
+        success = self._get(data, self.success_key) if self.require_success else None
+        keep = torch.zeros(data.shape, dtype=torch.bool)
+        returns = torch.zeros(data.shape, dtype=torch.float64)
+        self.seen = self.kept = 0
+        for row in range(data.shape[0]):
+            start = 0
+            for end in (done[row].nonzero().flatten() + 1).tolist():
+                ret = float(reward[row, start:end].double().sum())
+                ok = (self.min_return is None or ret >= self.min_return) and (
+                    success is None or bool(success[row, start:end].any())
+                )
+                self.seen += 1
+                if ok:
+                    self.kept += 1
+                    keep[row, start:end] = True
+                    returns[row, start:end] = ret
+                start = end
+        out = data[keep]
+        out.set("episode_return", returns[keep])
+        return out

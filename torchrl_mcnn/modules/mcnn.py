@@ -405,6 +405,12 @@ class MCNNActor(TensorDictSequential):
             scaler = ActionScaler.from_spec(action_spec)
         else:
             scaler = ActionScaler(action_low, action_high, action_dim=action_dim)
+        if scaler.low.ndim > 1:
+            raise ValueError(
+                f"MCNNActor: the action bounds have shape {tuple(scaler.low.shape)}, a batched (vectorised-env) action "
+                f"spec; pass the unbatched spec of one env, shape ({action_dim},) (e.g. `env.full_action_spec_unbatched"
+                "['action']` or `env.action_spec[0]`): the actor runs on any batch."
+            )
         if scaler.low.shape[-1] != action_dim:
             raise ValueError(
                 f"action bounds have shape {tuple(scaler.low.shape)} but the memories hold actions of size {action_dim}."
@@ -445,7 +451,7 @@ class MCNNActor(TensorDictSequential):
         bank, scaler = self.memory_bank, self.blend.action_scaler
         if actions is None and not bank.is_built:
             return
-        act = bank.actions if actions is None else actions.to(scaler.low)
+        act = bank.memories()[1] if actions is None else actions.to(scaler.low)
         low, high = scaler.low, scaler.high
         tol = 1e-5 * (high - low)
         outside = (act < low - tol) | (act > high + tol)
@@ -565,9 +571,31 @@ class MCNNActor(TensorDictSequential):
                 f"set_memories: new bank has obs/action sizes {(bank.obs_dim, bank.action_dim)}, the actor "
                 f"was built for {(self.memory_bank.obs_dim, self.memory_bank.action_dim)}."
             )
-        self._check_memory_actions(bank.actions)  # before anything is written
-        self.memory_bank.set_memories(
-            bank.observations, bank.actions, indices=bank.indices, loc=bank.loc, scale=bank.scale, eps=0.0
-        )
+        observations, actions, indices = bank.memories()
+        self._check_memory_actions(actions)  # before anything is written
+        self.memory_bank.set_memories(observations, actions, indices=indices, loc=bank.loc, scale=bank.scale, eps=0.0)
         if update_normalization:
             self.observation_scaler.set_stats(bank.loc, bank.scale)
+
+    def add_memories(self, observations: torch.Tensor, actions: torch.Tensor, **kwargs) -> torch.Tensor:
+        """Adds memories to the bank in place (:meth:`MemoryBank.add`) after checking the actions against the bounds.
+
+        The bank needs a fixed capacity first (``actor.memory_bank.set_capacity(C)``). Returns the rows written.
+        """
+        if isinstance(actions, torch.Tensor) and actions.ndim == 2:
+            self._check_memory_actions(actions)
+        return self.memory_bank.add(observations, actions, **kwargs)
+
+    # torchrl's stochastic losses read these from the actor; a deterministic actor has neither.
+    _NOT_PROBABILISTIC = (
+        "MCNNActor is deterministic: this loss (SACLoss, IQLLoss, CQLLoss, PPO, A2C) needs a probabilistic actor "
+        "with a distribution. Wrap it: `ProbabilisticMCNNActor.from_actor(actor)` "
+        "(torchrl_mcnn.modules.probabilistic); TD3Loss, TD3BCLoss, DDPGLoss and BCLoss take the MCNNActor as is."
+    )
+
+    @property
+    def log_prob_keys(self):
+        raise TypeError(self._NOT_PROBABILISTIC)
+
+    def get_dist(self, *args, **kwargs):
+        raise TypeError(self._NOT_PROBABILISTIC)
