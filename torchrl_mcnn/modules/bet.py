@@ -45,6 +45,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
+from torchrl.data import Bounded
 from torchrl.envs import CatFrames, Compose, UnsqueezeTransform
 from torchrl.envs.utils import ExplorationType, exploration_type
 
@@ -391,7 +392,7 @@ class BeTBinSampler(TensorDictModuleBase):
         return torch.multinomial(flat, 1, generator=self._gen(flat.device)).reshape(probs.shape[:-1])
 
     def _network_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        logits, offsets = (tensordict.get(k) for k in self.in_keys)
+        logits, offsets = (tensordict.get(k) for k in self.in_keys[:2])
         k = self.choose(logits)
         center = self.centers[k]
         offset = offsets.gather(-2, k[..., None, None].expand(*k.shape, 1, offsets.shape[-1])).squeeze(-2)
@@ -531,6 +532,12 @@ class _LastFrame(TensorDictModuleBase):
 # ---------------------------------------------------------------------------------------- actors
 def _scalers(action_spec, action_low, action_high, action_dim):
     if action_spec is not None:
+        # torchrl's Unbounded spec carries a box of +-float max, which ActionScaler would accept
+        if not isinstance(action_spec, Bounded):
+            raise ValueError(
+                f"BeT needs a bounded action spec (torchrl Bounded) to normalize actions to [-1, 1]; got "
+                f"{type(action_spec).__name__}. Pass action_low/action_high instead."
+            )
         scaler = ActionScaler.from_spec(action_spec)
     else:
         scaler = ActionScaler(action_low, action_high, action_dim=action_dim)
