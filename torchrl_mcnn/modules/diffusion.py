@@ -56,6 +56,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import Bounded
 
 from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
 from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, memory_key_path
@@ -507,8 +508,19 @@ class MCNNDiffusionSampler(DiffusionSampler):
 
 
 # ---------------------------------------------------------------------------------------------- actors
+def _check_bounded(action_spec) -> None:
+    # ActionScaler.from_spec takes any spec with a box: an Unbounded spec's box is +-float32 max, finite but
+    # meaningless as bounds (every action would normalize to ~0), so it is refused here by type.
+    if not isinstance(action_spec, Bounded):
+        raise ValueError(
+            f"Diffusion actors need a bounded action spec (torchrl Bounded); got {type(action_spec).__name__}. "
+            "Pass the env's Bounded action_spec, or action_low/action_high."
+        )
+
+
 def _action_scaler(action_spec, action_low, action_high, action_dim: int | None) -> ActionScaler:
     if action_spec is not None:
+        _check_bounded(action_spec)
         if action_low is not None or action_high is not None:
             raise ValueError("Pass either action_spec or action_low/action_high, not both.")
         scaler = ActionScaler.from_spec(action_spec)
@@ -907,9 +919,7 @@ def make_torchrl_diffusion_actor(
     from torchrl.modules import DiffusionActor
     from torchrl.objectives import DiffusionBCLoss
 
-    if action_spec is None:
-        raise ValueError("make_torchrl_diffusion_actor needs the env's Bounded action spec.")
-    ActionScaler.from_spec(action_spec)  # the same clear error for an unbounded spec
+    _check_bounded(action_spec)
     action_dim = int(action_spec.shape[-1])
     actor = DiffusionActor(
         action_dim=action_dim, obs_dim=int(obs_dim), num_steps=check_num_steps(num_steps), beta_start=beta_start,
