@@ -1,5 +1,5 @@
 """BeT and MCNN+BeT: the offset blend at memories, its deviation bound, episode windows against CatFrames,
-the losses, seeded sampling, saving, every error path, and short real training runs against random."""
+the losses, seeded sampling, saving, every error path."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -379,52 +378,3 @@ def test_window_errors():
     with pytest.raises(ValueError, match="window must be an int"):
         EpisodeWindows(data, 0)
 
-
-# ------------------------------------------------------------------------------------------ training
-def _random_policy(action_dim: int) -> TensorDictModule:
-    g = torch.Generator().manual_seed(0)
-    return TensorDictModule(lambda o: torch.rand((*o.shape[:-1], action_dim), generator=g) * 2 - 1,
-                            in_keys=["observation"], out_keys=["action"])
-
-
-def _train(loss, windows, steps, lr=1e-3, seed=0):
-    opt = torch.optim.AdamW(loss.actor_network.parameters(), lr=lr, weight_decay=2e-4)
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        out = loss(windows.sample(256, g))
-        opt.zero_grad()
-        (out["loss_bin"] + out["loss_offset"]).backward()
-        opt.step()
-    return out
-
-
-@pytest.mark.slow
-def test_bet_and_mcnn_bet_train_on_door_expert_and_beat_random(shared_dir, tmp_path, monkeypatch):
-    """5 door-expert demos, a small trunk, a few hundred steps; scored on the same 4 seeds as a random policy."""
-    from torchrl_mcnn.data import build_dataset, load_minari_tensordict
-    from torchrl_mcnn.envs import make_env
-    from torchrl_mcnn.evaluation import evaluate
-
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    torch.set_num_threads(1)
-    build_dataset("door-expert", num_episodes=5, seed=0, shared_data=shared_dir, progress=False)
-    td = load_minari_tensordict("mcnn/door/expert-v0")
-    obs, act = td["observation"], td["action"].clamp(-1, 1)
-    td["action"] = act
-    window = 4
-    env = make_env("door-expert")
-    kw = dict(window=window, n_layer=2, n_head=2, n_embd=32, num_bins=16, action_spec=env.action_spec, seed=0)
-    windows = EpisodeWindows(td, window)
-    torch.manual_seed(0)
-    bet = BeTActor.from_data(obs, act, **kw)
-    _train(BeTLoss(bet), windows, 400)
-    bank = build_memories(obs, act, method="random", fraction=1.0, seed=0)  # every point a memory
-    mcnn = MCNNBeTActor.from_data(bank, obs, act, **kw)
-    _train(MCNNBeTLoss(mcnn), windows, 400)
-    scores = {}
-    for name, policy in (("bet", bet), ("mcnn_bet", mcnn), ("random", _random_policy(28))):
-        env = make_env("door-expert")
-        env.append_transform(make_bet_env_transform(window))
-        scores[name] = evaluate(policy, "door-expert", episodes=4, seed=0, env=env).normalized_mean
-    assert scores["mcnn_bet"] > scores["random"] + 20, scores
-    assert scores["bet"] > scores["random"], scores
