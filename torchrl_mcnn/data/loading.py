@@ -43,6 +43,7 @@ import os
 import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -531,12 +532,23 @@ def load_minari_replay_buffer(
     prefetch: int | None = None,
     sampler=None,
     transform=None,
+    keys: Literal["all", "transition"] = "all",
 ):
     """A :class:`~torchrl.data.TensorDictReplayBuffer` holding a Minari dataset in memory.
 
     The data (:func:`load_minari_tensordict`) is put in a :class:`~torchrl.data.LazyTensorStorage`
     sized to the dataset, on ``device``, and sampled uniformly (:class:`~torchrl.data.RandomSampler`)
     unless ``sampler`` is given.
+
+    Key sets of the sampled batches:
+
+    * ``keys="all"`` (default): the keys of :func:`load_minari_tensordict` (``"episode"`` included)
+      plus the ``"index"`` a ``TensorDictReplayBuffer`` writes into every sample.
+    * ``keys="transition"``: only what an env rollout also holds, ``"observation"``, ``"action"``
+      and ``("next", "observation" | "reward" | "terminated" | "truncated" | "done")``, from a plain
+      :class:`~torchrl.data.ReplayBuffer` (no ``"index"``). Use it as the offline half of torchrl's
+      ``OfflineToOnlineReplayBuffer``: its ``torch.cat`` of offline and online batches needs the
+      same keys on both sides (``OfflineToOnlineTrainer`` projects online data onto these keys).
 
     Args:
         dataset_id: a Minari id, e.g. ``"mcnn/pointmaze/umaze-v0"``.
@@ -548,10 +560,11 @@ def load_minari_replay_buffer(
         prefetch: number of batches to prefetch in a background thread.
         sampler: a torchrl sampler (default ``RandomSampler()``).
         transform: an optional replay-buffer transform.
+        keys: ``"all"`` or ``"transition"`` (see above).
 
     Raises:
-        see :func:`load_minari_tensordict`; ``ValueError`` if ``batch_size < 1`` or ``device`` is not
-        available here (e.g. ``"cuda"`` without CUDA).
+        see :func:`load_minari_tensordict`; ``ValueError`` if ``batch_size < 1``, ``device`` is not
+        available here (e.g. ``"cuda"`` without CUDA) or ``keys`` is unknown.
 
     Examples:
         >>> import os, tempfile
@@ -562,18 +575,24 @@ def load_minari_replay_buffer(
         >>> rb = load_minari_replay_buffer("mcnn/pointmaze/umaze-v0", batch_size=32)
         >>> len(rb), rb.sample()["observation"].shape
         (400, torch.Size([32, 8]))
+        >>> sorted(load_minari_replay_buffer("mcnn/pointmaze/umaze-v0", keys="transition").sample(4).keys())
+        ['action', 'next', 'observation']
     """
-    from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+    from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
 
     if int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}.")
+    if keys not in ("all", "transition"):
+        raise ValueError(f"keys must be 'all' or 'transition', got {keys!r}.")
     device = check_device(device)
     td = load_minari_tensordict(
         dataset_id, download=download, num_episodes=num_episodes, episode_indices=episode_indices
     )
     if td.shape[0] == 0:
         raise ValueError(f"Minari dataset {dataset_id!r} has no transitions in the selected episodes.")
-    rb = TensorDictReplayBuffer(
+    if keys == "transition":
+        td = td.exclude("episode")
+    rb = (TensorDictReplayBuffer if keys == "all" else ReplayBuffer)(
         storage=LazyTensorStorage(td.shape[0], device=device),
         sampler=sampler if sampler is not None else RandomSampler(),
         batch_size=int(batch_size),

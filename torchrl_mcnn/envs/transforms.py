@@ -43,21 +43,36 @@ logger = logging.getLogger(__name__)
 def collect_pairs(
     data: Any, obs_key: NestedKey = "observation", action_key: NestedKey = "action"
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``(observation, action)`` pairs of a TensorDict or a ReplayBuffer, flattened to ``(N, D)``/``(N, A)``.
+    """The ``(observation, action)`` pairs of a TensorDict or a replay buffer, flattened to ``(N, D)``/``(N, A)``.
+
+    ``data`` may be a ``TensorDict``, any torchrl ``ReplayBuffer`` (its storage is read, not
+    sampled), an object with a ``storage`` and a length (a replay buffer of another kind), or
+    torchrl's ``OfflineToOnlineReplayBuffer``, whose *offline* buffer is read (memories come
+    from the dataset; online experience goes in with ``MemoryBank.add``).
 
     Raises:
         KeyError: if a key is missing (the message lists the keys present).
         TypeError: for an unsupported data type.
+        ValueError: for an empty buffer.
     """
     if isinstance(data, TensorDictBase):
         td = data
-    elif isinstance(data, ReplayBuffer):
+    else:
+        name = type(data).__name__
+        offline = getattr(data, "offline_buffer", None)
+        if offline is not None and hasattr(data, "online_buffer"):  # torchrl's OfflineToOnlineReplayBuffer
+            data = offline
+        storage = getattr(data, "storage", None)
+        if not isinstance(data, ReplayBuffer) and (storage is None or not hasattr(data, "__len__")):
+            raise TypeError(
+                f"Expected a TensorDict, a ReplayBuffer or an OfflineToOnlineReplayBuffer, got {name}."
+            )
         n = len(data)
         if n == 0:
-            raise ValueError("collect_pairs: the replay buffer is empty; extend it with data first.")
-        td = data.storage[:n]
-    else:
-        raise TypeError(f"Expected a TensorDict or a ReplayBuffer, got {type(data).__name__}.")
+            raise ValueError(f"collect_pairs: the replay buffer ({name}) is empty; extend it with data first.")
+        td = storage[:n]
+        if not isinstance(td, TensorDictBase):
+            raise TypeError(f"collect_pairs: the storage of {name} holds {type(td).__name__}, not TensorDicts.")
     keys = td.keys(True, True)
     for k in (obs_key, action_key):
         if k not in keys:
@@ -114,7 +129,10 @@ class MemoryTransform(Transform):
         action_key: NestedKey = "action",
         **kwargs,
     ) -> MemoryBank:
-        """Builds the memories from ``data`` (a TensorDict or a ReplayBuffer) and loads them into the bank.
+        """Builds the memories from ``data`` (a TensorDict or a replay buffer) and loads them into the bank.
+
+        ``data`` is read by :func:`collect_pairs`: a torchrl ``OfflineToOnlineReplayBuffer`` gives
+        its offline dataset.
 
         Rebuilding is allowed: the bank is updated in place, so an actor or loss sharing it sees
         the new memories.
