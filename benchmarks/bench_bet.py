@@ -115,13 +115,17 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default=str(HERE / "results" / "bet.json"))
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (1 on a loaded 2-core machine: 2-thread kernels stall there)")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     results = {
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
         "python": platform.python_version(),
-        "command": "python benchmarks/bench_bet.py" + (f" --device {args.device}" if args.device != "cpu" else ""),
+        "command": " ".join(["python benchmarks/bench_bet.py", *(argv if argv is not None else sys.argv[1:])]),
         "variant": "MCNNBeTActor + MCNNBeTLoss(reuse_memory_keys=True: per-token memories precomputed by "
                    "MemoryTransform and gathered with the windows) vs BeTActor + BeTLoss; 'searching' looks up "
                    "every token's memory at each step",
