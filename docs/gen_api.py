@@ -26,6 +26,8 @@ MODULES = [
     "torchrl_mcnn.modules.nonparametric",
     "torchrl_mcnn.modules.bet",
     "torchrl_mcnn.objectives.bet",
+    "torchrl_mcnn.modules.diffusion",
+    "torchrl_mcnn.objectives.diffusion",
     "torchrl_mcnn.tasks",
     "torchrl_mcnn.data.loading",
     "torchrl_mcnn.data.flatten",
