@@ -236,8 +236,8 @@ def normalized_score(
             ``ref_min``/``ref_max`` are given with a ``dataset`` that disagrees, or if they are equal.
 
     Examples:
-        >>> normalized_score("pen-expert", 3076.8331017826877)
-        100.0
+        >>> round(normalized_score("pen-expert", 1586.548), 3)  # half-way between pen's references
+        50.0
     """
     spec = task if isinstance(task, TaskSpec) else get_task(task)
     if dataset is not None:
