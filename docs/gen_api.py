@@ -24,6 +24,7 @@ MODULES = [
     "torchrl_mcnn.envs.transforms",
     "torchrl_mcnn.objectives.mcnn",
     "torchrl_mcnn.modules.nonparametric",
+    "torchrl_mcnn.modules.probabilistic",
     "torchrl_mcnn.modules.bet",
     "torchrl_mcnn.objectives.bet",
     "torchrl_mcnn.modules.diffusion",
