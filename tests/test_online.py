@@ -501,5 +501,5 @@ def test_loader_transition_keys_concatenate_with_online_batches(datasets_path):
 
 
 def test_init_memories_rejects_what_is_not_a_buffer():
-    with pytest.raises(TypeError, match="OfflineToOnlineReplayBuffer, got list"):
+    with pytest.raises(TypeError, match=r"Expected a TensorDict or a ReplayBuffer .*OfflineToOnlineReplayBuffer.*, got list"):
         MemoryTransform().init_memories([1, 2, 3])

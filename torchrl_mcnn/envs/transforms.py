@@ -65,7 +65,7 @@ def collect_pairs(
         storage = getattr(data, "storage", None)
         if not isinstance(data, ReplayBuffer) and (storage is None or not hasattr(data, "__len__")):
             raise TypeError(
-                f"Expected a TensorDict, a ReplayBuffer or an OfflineToOnlineReplayBuffer, got {name}."
+                f"Expected a TensorDict or a ReplayBuffer (torchrl's, an OfflineToOnlineReplayBuffer, or any object with a storage and a length), got {name}."
             )
         n = len(data)
         if n == 0:
