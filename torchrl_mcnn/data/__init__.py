@@ -17,9 +17,11 @@ from torchrl_mcnn.data.flatten import flatten_obs_dict, obs_key_order
 from torchrl_mcnn.data.loading import load_minari_dataset, load_minari_replay_buffer, load_minari_tensordict
 from torchrl_mcnn.data.pointmaze import PointMazePlanner, build_pointmaze_dataset
 from torchrl_mcnn.data.registry import DATASETS, build_dataset
+from torchrl_mcnn.data.windows import EpisodeWindows
 
 __all__ = [
     "DATASETS",
+    "EpisodeWindows",
     "PointMazePlanner",
     "build_dataset",
     "build_pointmaze_dataset",

@@ -8,7 +8,7 @@
   :mod:`~torchrl_mcnn.memories.ivf` is the inverted-file index the builders use on large problems.
 """
 
-from torchrl_mcnn.memories.bank import MemoryBank, MemoryMatch, nearest_neighbors
+from torchrl_mcnn.memories.bank import EpisodeFilter, Eviction, MemoryBank, MemoryMatch, nearest_neighbors
 from torchrl_mcnn.memories.builders import (
     BuilderName,
     IVFIndex,
@@ -24,6 +24,8 @@ __all__ = [
     "MemoryBank",
     "MemoryMatch",
     "nearest_neighbors",
+    "EpisodeFilter",
+    "Eviction",
     "BuilderName",
     "IVFIndex",
     "build_memories",

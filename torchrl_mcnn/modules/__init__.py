@@ -3,9 +3,22 @@
 * :mod:`~torchrl_mcnn.modules.mcnn`: :class:`MCNNActor` (lookup, input scaler, backbone, blend);
 * :mod:`~torchrl_mcnn.modules.mlp`: :class:`MLPBCActor`, :func:`make_mlp`;
 * :mod:`~torchrl_mcnn.modules.normalization`: the networks' input and action normalization;
-* :mod:`~torchrl_mcnn.modules.nonparametric`: :class:`NearestNeighborActor` (1-NN) and :class:`VINNActor`.
+* :mod:`~torchrl_mcnn.modules.nonparametric`: :class:`NearestNeighborActor` (1-NN) and :class:`VINNActor`;
+* :mod:`~torchrl_mcnn.modules.diffusion`: Diffusion-BC (epsilon or x0) and MCNN+Diffusion (the x0 blended at
+  every denoising step), plus a factory for TorchRL's own ``DiffusionActor``;
+* :mod:`~torchrl_mcnn.modules.bet`: behaviour transformers (BeT) and MCNN+BeT (the bin offset blended);
+* :mod:`~torchrl_mcnn.modules.probabilistic`: :class:`ProbabilisticMCNNActor` for SAC / IQL / CQL fine-tuning,
+  :class:`LambdaSchedule` and :func:`share_memories`.
 """
 
+from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor, fit_action_bins, make_bet_env_transform
+from torchrl_mcnn.modules.diffusion import (
+    DDPMSchedule,
+    DiffusionDenoiser,
+    DiffusionPolicyActor,
+    MCNNDiffusionActor,
+    make_torchrl_diffusion_actor,
+)
 from torchrl_mcnn.modules.mcnn import MCNNActor, MCNNBlend, MemoryLookup, knn_memory_term
 from torchrl_mcnn.modules.mlp import MLPBCActor, make_mlp
 from torchrl_mcnn.modules.nonparametric import NearestNeighborActor, VINNActor
@@ -29,4 +42,16 @@ __all__ = [
     "ActionScaler",
     "ObservationScaler",
     "input_normalization",
+    "BeTActor",
+    "MCNNBeTActor",
+    "fit_action_bins",
+    "make_bet_env_transform",
+    "DDPMSchedule",
+    "DiffusionDenoiser",
+    "DiffusionPolicyActor",
+    "MCNNDiffusionActor",
+    "make_torchrl_diffusion_actor",
+    "LambdaSchedule",
+    "ProbabilisticMCNNActor",
+    "share_memories",
 ]
