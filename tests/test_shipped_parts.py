@@ -243,3 +243,17 @@ def test_an_interrupted_save_keeps_the_previous_checkpoint_which_torchrl_checkpo
     with mock.patch.object(tc.os, "replace", _replace_failing_on(2)), pytest.raises(KeyboardInterrupt):
         Checkpoint(format="archive", policy=net).save(theirs)
     assert not theirs.exists()
+
+
+def test_action_scaler_refuses_unbounded_specs():
+    """An Unbounded spec's box is +-float max (finite), which would turn normalized actions into NaN."""
+    from torchrl.data import Bounded, Unbounded
+
+    from torchrl_mcnn.modules.normalization import ActionScaler
+
+    with pytest.raises(ValueError, match="bounded action spec"):
+        ActionScaler.from_spec(Unbounded(shape=(3,)))
+    with pytest.raises(ValueError, match="finite action bounds"):
+        ActionScaler(torch.full((2,), -3e38), torch.full((2,), 3e38))
+    scaler = ActionScaler.from_spec(Bounded(-2.0, 2.0, shape=(3,)))
+    assert torch.equal(scaler.normalize(torch.tensor([2.0, 0.0, -2.0])), torch.tensor([1.0, 0.0, -1.0]))

@@ -42,7 +42,10 @@ class ActionScaler(nn.Module):
         high = torch.as_tensor(1.0 if high is None else high, dtype=torch.get_default_dtype())
         if action_dim is not None:
             low, high = low.expand(action_dim).clone(), high.expand(action_dim).clone()
-        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        huge = torch.finfo(low.dtype).max / 4  # (high - low) must stay finite
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()) or (low.abs() > huge).any() or (
+            high.abs() > huge
+        ).any():
             raise ValueError(
                 "MCNN needs finite action bounds to normalize actions to [-1, 1]; got low/high "
                 f"{low.tolist()} / {high.tolist()}. Pass a Bounded action spec or action_low/action_high."
@@ -63,8 +66,11 @@ class ActionScaler(nn.Module):
         """From a torchrl ``Bounded`` spec (or ``None`` for ``[-1, 1]``)."""
         if action_spec is None:
             return cls(action_dim=action_dim)
+        from torchrl.data import Unbounded
+
         space = getattr(action_spec, "space", None)
-        if space is None or not hasattr(space, "low"):
+        # torchrl's Unbounded box carries +-float max, which is finite: refuse it by type, or actions go NaN
+        if isinstance(action_spec, Unbounded) or space is None or not hasattr(space, "low"):
             raise ValueError(
                 f"MCNN needs a bounded action spec (torchrl Bounded); got {type(action_spec).__name__}. "
                 "Pass action_low/action_high instead."
