@@ -275,8 +275,10 @@ def test_deviation_bound_at_every_denoising_step(T, seed, lamda, lipschitz, k, s
         a_m, w_ref = knn_memory_term(td["memory", "neighbors", "action"], td["memory", "neighbors", "distance"], lamda)
         torch.testing.assert_close(w, w_ref)
     # |x0_hat - a_m| = (1 - w) |L clip(f) - a_m| <= (1 - w) (L + |a_m|) <= 2 max(L, 1) (1 - w); 2 L (1 - w) at L = 1
-    bound = (1 - w) * (lipschitz + a_m.abs()) + 1e-5
-    assert (bound <= 2 * max(lipschitz, 1.0) * (1 - w) + 1e-5).all()
+    # (1 - w) clamped at 0: a sum of k softmax weights can round to 1 + 1e-7, and a negative slack flips the check
+    slack = (1 - w).clamp_min(0.0)
+    bound = slack * (lipschitz + a_m.abs()) + 1e-5
+    assert (bound <= 2 * max(lipschitz, 1.0) * slack + 1e-5 * (1 + 1e-3)).all()
     traj = actor.sampler.x0_trajectory(td.select("diffusion", "memory"))  # normalized = env units for [-1, 1]
     assert ((traj - a_m).abs() <= bound).all()
     assert ((td["action"] - a_m).abs() <= bound).all()
