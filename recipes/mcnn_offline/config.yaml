@@ -3,9 +3,12 @@
 # Any key can be overridden on the command line (hydra syntax), e.g. optim.steps=20000 memory.lamda=1.
 defaults:
   - _self_
+  - backbone: mlp                       # mlp | diffusion | bet (recipes/mcnn_offline/backbone/*.yaml)
   - override hydra/job_logging: stdout   # logs go to the terminal, no train.log file in the cwd
 task: door-human          # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
 method: mcnn              # mcnn | mlp_bc | mcnn_interp | mlp_bc_oversample | nn1 | vinn
+                          # backbone=diffusion: diffusion_bc | diffusion_bc_x0 | torchrl_diffusion | mcnn_diffusion
+                          #   | diffusion_interp;  backbone=bet: bet | mcnn_bet | bet_interp
 download: false           # for a remote Minari id, when online
 num_episodes: null        # keep the first N episodes (e.g. 5, 10, 25, 100 expert demos)
 num_steps: null           # or keep the first N transitions (PointMaze: 10000, 100000, 1000000)
@@ -25,7 +28,7 @@ memory:                   # the paper's fixed setting
 
 interp:                   # mcnn_interp, the variant: the MLP-BC network + every dataset point as a memory
   ks: [1, 10]             # nearest memories in the memory term (1: 1-NN-like, 10: VINN-like kernel)
-  lambdas: [0.0, 0.3, 1.0, 3.0, 10.0, 1.0e9]   # 0: the memories alone (1-NN / VINN); 1e9: the network alone
+  lambdas: [0.0, 0.3, 1.0, 3.0, 10.0, 1.0e+9]   # 0: the memories alone (1-NN / VINN); 1e9: the network alone
   temperature: 1.0        # the k-NN kernel softmax(-d / T) (VINN: 1)
 
 select:                   # how mlp_bc / mlp_bc_oversample / mcnn_interp choose the stopping step (and k, lambda)

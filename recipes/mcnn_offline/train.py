@@ -1,6 +1,8 @@
 """Offline MCNN (and baselines) on one task: train, evaluate, log, checkpoint.
 
     python recipes/mcnn_offline/train.py task=door-human method=mcnn optim.steps=20000
+    python recipes/mcnn_offline/train.py task=door-expert num_episodes=10 method=mcnn_diffusion backbone=diffusion
+    python recipes/mcnn_offline/train.py task=door-expert num_episodes=10 method=mcnn_bet backbone=bet
 
 Reads top to bottom: data -> policy and loss -> replay buffer -> training loop with periodic
 evaluation -> final evaluation. A run stopped with Ctrl-C (or killed with SIGTERM) writes a
@@ -54,7 +56,9 @@ def run(cfg) -> dict:
                 logger.log_scalar(f"train/{k}", v, step=step)
 
     # snapshots at each candidate stopping step, for the selection (select.*) after training
-    selecting = cfg["method"] in utils.SELECTED_METHODS and (cfg["select"]["early_stop"] or cfg["method"] == "mcnn_interp")
+    selecting = cfg["method"] in utils.SELECTED_METHODS and (
+        cfg["select"]["early_stop"] or cfg["method"] in utils.VARIANT_METHODS
+    )
     snapshots = utils.Snapshots(run_dir / "snapshots") if selecting else None
     sel_interval, eval_interval = int(cfg["select"]["interval"]), int(cfg["eval"]["interval"])
     rollout_es = selecting and cfg["select"]["mode"] == "rollout" and cfg["select"]["early_stop"]
@@ -85,6 +89,7 @@ def run(cfg) -> dict:
             policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
             checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=interval,
             log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=cfg,
+            **utils.backbone_optimizer(cfg, cfg["method"]),
         )
 
     # 3b. selection: the stopping step, and for the variant its k and lambda (rollout or holdout, see select.mode)

@@ -41,9 +41,30 @@ from torchrl_mcnn.tasks import TASKS, TaskSpec
 
 logger = logging.getLogger("mcnn_offline")
 
-TRAINED_METHODS = ("mcnn", "mlp_bc", "mcnn_interp", "mlp_bc_oversample")
+MLP_METHODS = ("mcnn", "mlp_bc", "mcnn_interp", "mlp_bc_oversample")
+#: the diffusion and behaviour-transformer methods (issue 10); each names the backbone group it needs
+DIFFUSION_METHODS = ("diffusion_bc", "diffusion_bc_x0", "torchrl_diffusion", "mcnn_diffusion", "diffusion_interp")
+BET_METHODS = ("bet", "mcnn_bet", "bet_interp")
+BACKBONE_METHODS = DIFFUSION_METHODS + BET_METHODS
+INTERP_BACKBONE_METHODS = ("diffusion_interp", "bet_interp")  # every point a memory, the backbone a full policy
+TRAINED_METHODS = MLP_METHODS + BACKBONE_METHODS
 NONPARAMETRIC_METHODS = ("nn1", "vinn")
 METHODS = TRAINED_METHODS + NONPARAMETRIC_METHODS
+
+
+def method_backbone(method: str) -> str:
+    """The backbone config group (``backbone=...``) a method needs: ``mlp``, ``diffusion`` or ``bet``."""
+    return "diffusion" if method in DIFFUSION_METHODS else "bet" if method in BET_METHODS else "mlp"
+
+
+#: the settings each backbone group (``recipes/mcnn_offline/backbone/<name>.yaml``) may hold, besides ``name``
+BACKBONE_KEYS: dict[str, tuple[str, ...]] = {
+    "mlp": (),
+    "diffusion": ("num_steps", "beta_schedule", "lamda", "lipschitz", "eval_mode", "t_dim", "hidden", "depth",
+                  "torchrl_num_steps"),
+    "bet": ("window", "num_bins", "n_layer", "n_head", "n_embd", "dropout", "gamma", "offset_weight", "lamda",
+            "lipschitz", "weight_decay", "kmeans_iters"),
+}
 
 
 # ----------------------------------------------------------------------------- config
@@ -114,6 +135,7 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
         norm = _get(cfg, "network.input_norm")
         if norm is not None and norm not in INPUT_NORMS:
             raise ValueError(f"Config key 'network.input_norm' is {norm!r}; use one of {', '.join(INPUT_NORMS)}.")
+    _validate_backbone(cfg, method)
     if method in SELECTED_METHODS and cfg.get("select") is not None:
         mode = _get(cfg, "select.mode")
         if mode not in SELECTION_MODES:
@@ -123,7 +145,10 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
             _check_int(cfg, "select.val_episodes", minimum=1)
         else:
             _check_int(cfg, "select.folds", minimum=2, what=" (leave-episodes-out folds)")
-        if method == "mcnn_interp":
+        if method in INTERP_BACKBONE_METHODS and mode != "rollout":
+            raise ValueError(f"Config key 'select.mode' is {mode!r}, but {method} chooses lambda on validation "
+                             f"rollouts only: pass select.mode=rollout.")
+        if method in ("mcnn_interp", *INTERP_BACKBONE_METHODS):
             ks, lambdas = _get(cfg, "interp.ks"), _get(cfg, "interp.lambdas")
             if not ks or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in ks):
                 raise ValueError(f"Config key 'interp.ks' must be a list of positive integers, got {ks!r}.")
@@ -131,6 +156,39 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
                                   or x < 0 for x in lambdas):
                 raise ValueError(f"Config key 'interp.lambdas' must be a list of finite numbers >= 0, got {lambdas!r}.")
     _check_device(cfg.get("device", "cpu"))
+
+
+def _validate_backbone(cfg: Mapping[str, Any], method: str) -> None:
+    """The ``backbone`` group: the one ``method`` needs, and only settings that group knows."""
+    backbone = cfg.get("backbone")
+    if backbone is None:  # a config from before the backbone groups: only the MLP methods
+        if method in BACKBONE_METHODS:
+            raise ValueError(f"Config key 'backbone' is missing: method={method} needs backbone={method_backbone(method)}.")
+        return
+    name = backbone.get("name") if isinstance(backbone, Mapping) else None
+    if name not in BACKBONE_KEYS:
+        raise ValueError(f"Config key 'backbone.name' is {name!r}; use one of {', '.join(BACKBONE_KEYS)} "
+                         f"(backbone=mlp|diffusion|bet on the command line).")
+    need = method_backbone(method)
+    if method in TRAINED_METHODS and name != need:
+        raise ValueError(f"Config key 'backbone' is {name!r}, but method={method} needs backbone={need} "
+                         f"(add backbone={need} to the command line).")
+    unknown = [k for k in backbone if k != "name" and k not in BACKBONE_KEYS[name]]
+    if unknown:
+        raise ValueError(f"Config key 'backbone.{unknown[0]}' is not a setting of backbone {name!r}; its settings: "
+                         f"{', '.join(BACKBONE_KEYS[name]) or 'none'}.")
+    for key in ("num_steps", "torchrl_num_steps", "window", "num_bins", "n_layer", "n_head", "n_embd", "hidden",
+                "depth", "t_dim", "kmeans_iters"):
+        if key in backbone:
+            _check_int(cfg, f"backbone.{key}", minimum=1)
+    for key in ("lamda", "lipschitz", "gamma", "offset_weight", "weight_decay", "dropout"):
+        value = backbone.get(key)
+        if key in backbone and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                or not math.isfinite(value) or value < 0):
+            raise ValueError(f"Config key 'backbone.{key}' must be a finite number >= 0, got {value!r}.")
+    if name == "bet" and int(backbone.get("n_embd", 120)) % int(backbone.get("n_head", 6)):
+        raise ValueError(f"Config keys 'backbone.n_embd' ({backbone.get('n_embd')}) and 'backbone.n_head' "
+                         f"({backbone.get('n_head')}): the embedding must be a multiple of the number of heads.")
 
 
 _SAFE_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
@@ -441,6 +499,8 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
         return VINNActor(obs, act, k=int(cfg.get("vinn_k", 10))), None, None
     torch.manual_seed(seed)
     low, high = _action_bounds(ds)
+    if method in BACKBONE_METHODS:
+        return make_backbone_policy(method, ds, cfg, seed, low, high)
     mem = cfg["memory"]
     net = cfg["network"]
     cells = list(net.get("num_cells", [256, 256]))
@@ -473,6 +533,8 @@ def make_replay_buffer(ds: Dataset, cfg: Mapping[str, Any], method: str, bank=No
     and stored with it, so a training step does not search the bank again. For the rebuttal
     baseline ``mlp_bc_oversample`` the memories (built as for MCNN) are repeated ``k`` times.
     """
+    if method in BACKBONE_METHODS:
+        return make_backbone_buffer(ds, cfg, method)
     data = ds.data.select("observation", "action")
     if bank is not None:
         data = MemoryTransform(bank)(data.clone())
@@ -529,12 +591,25 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
 def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
              diagnostics: bool = True) -> tuple[EvalResult, dict[str, float]]:
     """Evaluates ``policy`` on ``episodes`` seeded episodes; ``diagnostics=False`` skips the memory figures."""
-    want = diagnostics and isinstance(policy, MCNNActor)
-    result = evaluate(
-        policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
-        return_rollouts=want,
-    )
-    diag = memory_diagnostics(result, policy, ds) if want else {}
+    want = diagnostics and (isinstance(policy, MCNNActor) or is_backbone_memory_actor(policy))
+    own_env = env is None and needs_window_env(policy)
+    if own_env:
+        env = make_policy_env(policy, ds.task)
+    reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
+    try:
+        result = evaluate(
+            policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
+            return_rollouts=want,
+        )
+    finally:
+        if own_env:
+            env.close()
+    if not want:
+        diag = {}
+    elif isinstance(policy, MCNNActor):
+        diag = memory_diagnostics(result, policy, ds)
+    else:
+        diag = rollout_memory_figures(result)
     result.rollouts = None
     return result, diag
 
@@ -743,6 +818,8 @@ def train_policy(
     resume: bool = True,
     max_steps_this_call: int | None = None,
     config: Mapping[str, Any] | None = None,
+    optimizer: str = "adam",
+    weight_decay: float = 0.0,
 ) -> list[dict]:
     """The training loop: sample, loss, step; periodic eval, logging and checkpoints.
 
@@ -756,7 +833,12 @@ def train_policy(
     """
     from tqdm.auto import tqdm
 
-    optim = torch.optim.Adam(policy.parameters(), lr=lr)
+    if optimizer == "adam":
+        optim = torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay)
+    elif optimizer == "adamw":
+        optim = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=weight_decay)
+    else:
+        raise ValueError(f"optimizer={optimizer!r}; use 'adam' or 'adamw'.")
     ckpt = run_dir / "checkpoint.pt" if run_dir is not None else None
     start, history = 0, []
     if resume and ckpt is not None and ckpt.exists():
@@ -780,13 +862,14 @@ def train_policy(
                 batch = rb.sample()
                 out = loss(batch)
                 optim.zero_grad(set_to_none=True)
-                out["loss_bc"].backward()
+                total = loss_total(out)
+                total.backward()
                 optim.step()
                 step += 1
                 bar.update(1)
                 if log_fn is not None and (step % 100 == 0 or step == steps):
-                    log_fn({k: v.item() for k, v in out.items()}, step)
-                    bar.set_postfix(loss=f"{out['loss_bc'].item():.4f}")
+                    log_fn({k: float(v.detach().float().mean()) for k, v in out.items()}, step)
+                    bar.set_postfix(loss=f"{total.item():.4f}")
                 if eval_fn is not None and eval_interval and (step % eval_interval == 0 or step == steps):
                     try:
                         with stopper.interruptible():
@@ -841,7 +924,8 @@ def summarize(result: EvalResult) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- the variant and model selection
-SELECTED_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp")  # methods whose stopping step can be selected
+SELECTED_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp", *BACKBONE_METHODS)  # stopping step selectable
+VARIANT_METHODS = ("mcnn_interp", *INTERP_BACKBONE_METHODS)  # methods whose lambda (and k) is selected
 NETWORK_ONLY = 1e9  # a lambda at which w = 0 except exactly at a memory: the network alone
 
 
@@ -924,7 +1008,12 @@ def rollout_scores(policy, ds: Dataset, cfg: Mapping[str, Any], env=None) -> flo
 
 
 def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
-    """Validation-rollout score of every variant candidate around ``bc_actor``'s (current) network."""
+    """Validation-rollout score of every variant candidate around ``bc_actor``'s (current) network.
+
+    For a backbone (diffusion, BeT) the candidates are the ``k = 1`` ones (see :func:`backbone_variant`).
+    """
+    if not isinstance(bc_actor, MLPBCActor):
+        return backbone_variant_table(bc_actor, ds, cfg)
     table = {}
     temperature = float(cfg["interp"]["temperature"])
     env = make_env(ds.task)
@@ -1031,7 +1120,12 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
         raise ValueError(f"Unknown select.mode {mode!r}; use one of {SELECTION_MODES}.")
     if chosen["step"] in steps:
         snapshots.load(chosen["step"], policy)
-    if method == "mcnn_interp":
+    if method in INTERP_BACKBONE_METHODS:
+        table = rollout_variant_table(policy, ds, cfg)
+        info["validation_variant"] = table
+        chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
+        policy = backbone_variant(policy, ds, cfg, lamda=chosen["lamda"])
+    elif method == "mcnn_interp":
         if mode == "rollout":
             table = rollout_variant_table(policy, ds, cfg)
             info["validation_variant"] = table
@@ -1042,3 +1136,259 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     logger.info("selection (%s): %s", mode, chosen)
     return policy, info
 
+
+
+# ----------------------------------------------------------------------------- backbones (issue 10)
+def loss_total(out) -> torch.Tensor:
+    """The sum of a loss module's ``loss_*`` entries (``loss_bc``; ``loss_bin + loss_offset``; ``loss_diffusion``).
+
+    Raises:
+        KeyError: when the output holds no ``loss_*`` entry, naming the keys it holds.
+    """
+    terms = [v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_")]
+    if not terms:
+        raise KeyError(f"The loss output holds no 'loss_*' entry to minimise (keys: {sorted(out.keys())}).")
+    return sum(terms[1:], terms[0])
+
+
+def _backbone_spec(low: torch.Tensor, high: torch.Tensor):
+    from torchrl.data import Bounded
+
+    return Bounded(low, high, shape=low.shape, dtype=low.dtype)
+
+
+def _bounded_actions(ds: Dataset, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """The data's actions inside the env's bounds (the backbones work in normalized [-1, 1] units; the envs clip)."""
+    return ds.act.clamp(low.to(ds.act.dtype), high.to(ds.act.dtype))
+
+
+def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int, low: torch.Tensor,
+                         high: torch.Tensor):
+    """The diffusion or BeT policy of ``method`` and its loss: ``(policy, loss, None)``.
+
+    Every backbone's network reads ``network.input_norm`` of the observation; memories are searched in
+    the bank's own z-scored space. ``*_interp``: every dataset point is a memory and the backbone is
+    trained as a full policy (lambda is 1e9 until the selection sets it).
+    """
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    bb = dict(cfg["backbone"])
+    mem = cfg["memory"]
+    spec = _backbone_spec(low, high)
+    obs, act = ds.obs, _bounded_actions(ds, low, high)
+    norm = cfg["network"].get("input_norm", "isotropic")
+    if method in DIFFUSION_METHODS:
+        from torchrl_mcnn.modules.diffusion import (
+            DiffusionPolicyActor,
+            MCNNDiffusionActor,
+            make_torchrl_diffusion_actor,
+        )
+        from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss
+
+        if method == "torchrl_diffusion":  # as TorchRL ships it: raw observation, 100 linear-beta steps
+            actor, loss = make_torchrl_diffusion_actor(obs.shape[-1], spec, num_steps=int(bb.get("torchrl_num_steps", 100)))
+            return actor, loss, None
+        kw = dict(num_steps=int(bb.get("num_steps", 5)), beta_schedule=bb.get("beta_schedule", "vp"),
+                  mode=bb.get("eval_mode", "stochastic"), seed=seed, t_dim=int(bb.get("t_dim", 16)),
+                  hidden=int(bb.get("hidden", 256)), depth=int(bb.get("depth", 3)))
+        if method in ("diffusion_bc", "diffusion_bc_x0"):
+            prediction = "epsilon" if method == "diffusion_bc" else "x0"
+            actor = DiffusionPolicyActor.from_data(obs, spec, input_norm=norm, prediction=prediction, **kw)
+            return actor, DiffusionBCLoss(actor), None
+        loc, scale, clip = input_normalization(obs, norm)
+        if method == "mcnn_diffusion":
+            bank = build_memories(obs, act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,
+                                  distance_space=mem.get("distance_space", "normalized"))
+            lamda = float(bb.get("lamda", 10.0))
+        else:
+            bank, lamda = MemoryBank.from_tensors(obs, act), NETWORK_ONLY
+        actor = MCNNDiffusionActor(bank, action_spec=spec, lamda=lamda, lipschitz=float(bb.get("lipschitz", 1.0)),
+                                   input_loc=loc, input_scale=scale, input_clip=clip, **kw)
+        loss = MCNNDiffusionLoss(actor, reuse_memory_keys=False,
+                                 train_on="blend" if method == "mcnn_diffusion" else "network")
+        return actor, loss, None
+    from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
+    from torchrl_mcnn.objectives.bet import BeTLoss, MCNNBeTLoss
+
+    kw = dict(action_spec=spec, num_bins=int(bb.get("num_bins", 64)), input_norm=norm, seed=seed,
+              kmeans_iters=int(bb.get("kmeans_iters", 50)), **_bet_trunk(bb))
+    lkw = dict(gamma=float(bb.get("gamma", 2.0)), offset_weight=float(bb.get("offset_weight", 1000.0)))
+    if method in ("bet", "bet_interp"):  # bet_interp: BeT trained as a full policy; memories join after selection
+        actor = BeTActor.from_data(obs, act, **kw)
+        return actor, BeTLoss(actor, **lkw), None
+    bank = build_memories(obs, act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,
+                          distance_space=mem.get("distance_space", "normalized"))
+    actor = MCNNBeTActor.from_data(bank, obs, act, lamda=float(bb.get("lamda", 1.0)),
+                                   lipschitz=float(bb.get("lipschitz", 1.0)), **kw)
+    loss = MCNNBeTLoss(actor, beta_schedule=mem.get("beta_schedule", "official"), beta=float(mem.get("beta", 0.99)),
+                       **lkw)
+    return actor, loss, None
+
+
+def _bet_trunk(bb: Mapping[str, Any]) -> dict[str, Any]:
+    return dict(window=int(bb.get("window", 10)), n_layer=int(bb.get("n_layer", 6)), n_head=int(bb.get("n_head", 6)),
+                n_embd=int(bb.get("n_embd", 120)), dropout=float(bb.get("dropout", 0.1)))
+
+
+class WindowBuffer:
+    """Batches of observation windows (:class:`~torchrl_mcnn.data.windows.EpisodeWindows`) behind ``sample()``.
+
+    Drawn with torch's global generator, so a checkpoint's RNG state resumes the same batches
+    (what ``TensorDictReplayBuffer`` + ``RandomSampler`` give the other methods).
+    """
+
+    def __init__(self, windows, batch_size: int):
+        self.windows, self.batch_size = windows, int(batch_size)
+
+    def sample(self):
+        return self.windows.sample(self.batch_size)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+
+def make_backbone_buffer(ds: Dataset, cfg: Mapping[str, Any], method: str):
+    """The training batches of a backbone: windows for BeT, transitions for diffusion (actions within bounds)."""
+    low, high = _action_bounds(ds)
+    data = ds.data.select("observation", "action", "episode").clone()
+    data["action"] = _bounded_actions(ds, low, high)
+    batch = int(cfg["optim"]["batch_size"])
+    if method in BET_METHODS:
+        from torchrl_mcnn.data.windows import EpisodeWindows
+
+        return WindowBuffer(EpisodeWindows(data, int(cfg["backbone"].get("window", 10))), batch)
+    data = data.select("observation", "action")
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]), sampler=RandomSampler(), batch_size=batch)
+    rb.extend(data)
+    return rb
+
+
+def backbone_optimizer(cfg: Mapping[str, Any], method: str) -> dict[str, Any]:
+    """``train_policy``'s optimizer keywords: AdamW with ``backbone.weight_decay`` for BeT (official), else Adam."""
+    if method in BET_METHODS:
+        return {"optimizer": "adamw", "weight_decay": float(cfg["backbone"].get("weight_decay", 2e-4))}
+    return {}
+
+
+def _is_bet(policy) -> bool:
+    from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
+
+    return isinstance(policy, (BeTActor, MCNNBeTActor))
+
+
+def needs_window_env(policy) -> bool:
+    """Whether ``policy`` reads an observation window (BeT), so its env needs ``make_bet_env_transform``."""
+    return _is_bet(policy)
+
+
+def make_policy_env(policy, task):
+    """The evaluation env of ``task`` for ``policy``: with the observation-window transform for BeT."""
+    env = make_env(task)
+    if _is_bet(policy):
+        from torchrl_mcnn.modules.bet import make_bet_env_transform
+
+        env.append_transform(make_bet_env_transform(policy.window))
+    return env
+
+
+def reseed_policy(policy) -> None:
+    """Restarts a seeded stochastic policy's own noise generator (diffusion, BeT): evaluations repeat exactly."""
+    from torchrl_mcnn.modules.diffusion import DiffusionPolicyActor, MCNNDiffusionActor
+
+    if isinstance(policy, (DiffusionPolicyActor, MCNNDiffusionActor)):
+        policy.sampler.reseed()
+    elif _is_bet(policy):
+        policy.set_seed(policy.sampler.seed)
+
+
+def is_backbone_memory_actor(policy) -> bool:
+    from torchrl_mcnn.modules.bet import MCNNBeTActor
+    from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
+
+    return isinstance(policy, (MCNNDiffusionActor, MCNNBeTActor))
+
+
+def rollout_memory_figures(result: EvalResult) -> dict[str, float]:
+    """w on eval steps, the share with w > 0.01 and > 0.5, and the median memory distance (as for the MLP)."""
+    if not result.rollouts:
+        return {}
+    w = torch.cat([r["memory", "weight"].reshape(-1) for r in result.rollouts])
+    d = torch.cat([r["memory", "distance"].reshape(-1) for r in result.rollouts])
+    return dict(w_eval_mean=float(w.mean()), w_eval_gt_001=float((w > 0.01).float().mean()),
+                w_eval_gt_05=float((w > 0.5).float().mean()), d_eval_median=float(d.median()))
+
+
+def _set_lamda(actor, lamda: float) -> None:
+    blend = actor.blend if hasattr(actor, "blend") else actor.sampler
+    blend.lamda.fill_(float(lamda))
+
+
+def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: float):
+    """The backbone's variant at ``lamda``: every dataset point a memory (k = 1), the trained backbone the network.
+
+    ``diffusion_interp`` trains an MCNN+Diffusion actor over all points as a full policy, so its
+    variant is that actor with ``lamda`` set; ``bet_interp`` trains BeT, whose network and bins are
+    put into an MCNN+BeT actor over all points. ``lamda = 0`` is 1-NN, ``1e9`` the backbone.
+    """
+    from torchrl_mcnn.memories.bank import MemoryBank
+    from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
+
+    if isinstance(policy, BeTActor):
+        low, high = _action_bounds(ds)
+        bb = dict(cfg["backbone"])
+        bins = policy.sampler.centers
+        variant = MCNNBeTActor(MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)), bins,
+                               action_spec=_backbone_spec(low, high), lamda=float(lamda),
+                               lipschitz=float(bb.get("lipschitz", 1.0)), seed=policy.sampler.seed, **_bet_trunk(bb))
+        variant.network.load_state_dict(policy.network.state_dict())
+        variant.eval()
+        return variant
+    _set_lamda(policy, lamda)
+    return policy
+
+
+def backbone_variant_table(policy, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
+    """Validation-rollout score of each ``k = 1`` variant candidate (``interp.lambdas``) around a backbone."""
+    cands = [(k, lam) for k, lam in variant_candidates(cfg) if k == 1] or [(1, float(x)) for x in cfg["interp"]["lambdas"]]
+    skipped = [c for c in variant_candidates(cfg) if c[0] != 1]
+    if skipped:
+        logger.info("backbone variants use k = 1 only (skipping %s)", skipped)
+    variant = backbone_variant(policy, ds, cfg, lamda=cands[0][1])
+    env = make_policy_env(variant, ds.task)
+    table = {}
+    try:
+        for k, lam in cands:
+            _set_lamda(variant, lam)
+            table[candidate_key(k, lam)] = rollout_scores(variant, ds, cfg, env=env)
+    finally:
+        env.close()
+        if variant is policy:
+            _set_lamda(policy, NETWORK_ONLY)
+    return table
+
+
+BACKBONE_DIR = Path(__file__).resolve().parent / "backbone"
+
+
+def apply_backbone(cfg: dict, name: str) -> dict:
+    """``cfg`` with the backbone group ``name`` merged in, as hydra's ``backbone=<name>`` does (for plain dicts).
+
+    Raises:
+        ValueError: when there is no ``backbone/<name>.yaml``, naming the groups there are.
+    """
+    import yaml
+
+    path = BACKBONE_DIR / f"{name}.yaml"
+    if not path.is_file():
+        have = sorted(p.stem for p in BACKBONE_DIR.glob("*.yaml"))
+        raise ValueError(f"Config key 'backbone' is {name!r}; the groups are {', '.join(have)} ({BACKBONE_DIR}).")
+
+    def merge(dst: dict, src: Mapping) -> None:
+        for key, value in src.items():
+            if isinstance(value, Mapping) and isinstance(dst.get(key), dict) and key != "backbone":
+                merge(dst[key], value)
+            else:
+                dst[key] = dict(value) if isinstance(value, Mapping) else value
+
+    merge(cfg, yaml.safe_load(path.read_text()) or {})
+    return cfg
