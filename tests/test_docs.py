@@ -25,7 +25,8 @@ def _python_blocks(path: Path) -> list[str]:
 
 DOC_BLOCKS = [
     pytest.param(block, id=f"{path.name}-{i}")
-    for path in [ROOT / "README.md", ROOT / "docs" / "getting_started.md", ROOT / "docs" / "reliability.md"]
+    for path in [ROOT / "README.md", ROOT / "docs" / "getting_started.md", ROOT / "docs" / "reliability.md",
+                 ROOT / "docs" / "backbones.md"]
     for i, block in enumerate(_python_blocks(path))
     if "download=True" not in block  # needs internet
 ]
