@@ -1,0 +1,98 @@
+# Offline-to-online recipe (TorchRL sota-implementations style). One-line run:
+#   python recipes/mcnn_online/train.py task=door-expert num_episodes=5 actor=mcnn loss=td3bc
+# TorchRL's own offline-to-online SAC configuration (sota-implementations/offline_to_online) as a row:
+#   python recipes/mcnn_online/train.py task=door-expert num_episodes=5 actor=mlp_tanh loss=sac offline.steps=0 \
+#     online.utd=0.064 optim.tau=0.001 online.anneal_frames=<online.frames / 2> network.input_norm=none critic.input_norm=none
+# Any key can be overridden on the command line (hydra syntax).
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout
+task: door-expert         # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
+actor: mcnn               # mcnn | mlp (deterministic, for td3bc) | mlp_tanh (TanhNormal MLP, for iql / sac)
+loss: td3bc               # td3bc | iql | sac (torchrl's TD3BCLoss, IQLLoss, SACLoss)
+download: false
+num_episodes: 5           # keep the first N episodes of the dataset (null: all)
+num_steps: null           # or the first N transitions (PointMaze: 10000)
+build: {}
+seed: 0
+device: cpu
+
+memory:                   # the MCNN actor's memories (the offline recipe's paper setting)
+  builder: neural_gas
+  fraction: 0.1
+  lamda: 10.0
+  lipschitz: 1.0
+  distance_space: normalized
+  squash: hard
+
+network:                  # the actor's network (MCNN and MLP actors: the same MLP)
+  num_cells: [256, 256]
+  input_norm: isotropic   # mlp / mlp_tanh actors' input (the MCNN actor z-scores with its bank, as offline)
+
+critic:
+  num_cells: [256, 256]
+  input_norm: zscore      # the critics' observation input
+
+probabilistic:             # the probabilistic MCNN actor (actor=mcnn with iql / sac): ProbabilisticMCNNActor
+  scale: state_independent  # state_independent | state_dependent
+  init_scale: 0.3           # normalized action units (a fraction of the half-range)
+
+growth:                   # MCNN actors: add collected episodes to the memories (MemoryBank.add, EpisodeFilter)
+  enabled: false
+  capacity: 20000         # online memory slots beside the offline memories
+  eviction: fifo          # fifo | lowest_return (offline memories are never evicted)
+  min_return: null        # keep episodes whose return clears this (null: no bar)
+  require_success: true   # ... and that succeed
+
+lamda_schedule:           # MCNN actors: lambda during the online phase (LambdaSchedule), per collector batch
+  kind: constant          # constant | linear | exponential (from memory.lamda to end)
+  end: null
+  batches: 0
+
+offline:
+  steps: 5000             # gradient steps on the offline data before collecting
+
+online:
+  frames: 20000           # env steps of the online phase
+  frames_per_batch: 1000  # a multiple of the horizon (door: 200) cuts no episode
+  utd: 1.0                # gradient steps per env step (torchrl's sota offline_to_online: 64 per 1000 = 0.064)
+  offline_fraction: 0.5   # offline share of each batch at online step 0
+  anneal_frames: 20000    # ... decayed linearly to 0 over this many env steps (0: kept fixed)
+  capacity: 1000000
+  exploration_sigma: 0.1  # td3bc: additive Gaussian noise (torchrl AdditiveGaussianModule); iql/sac sample
+
+optim:
+  lr: 3.0e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005              # SoftUpdate
+  policy_delay: 2         # td3bc: actor and target updates every 2 critic steps
+  td3bc_alpha: 2.5
+  iql_temperature: 3.0
+  iql_expectile: 0.7
+  reward_scale: 1.0
+
+eval:
+  interval: 2000          # env steps between evaluations (a multiple of online.frames_per_batch); also at step 0
+  episodes: 10
+  seed: 1000              # episode seeds seed, seed+1, ...: the same for every row
+  final_episodes: 20
+
+logger:
+  backend: csv            # csv | tensorboard | wandb | "" (off)
+  exp_name: mcnn_online
+  project: torchrl-mcnn
+  mode: offline
+
+checkpoint:
+  interval: 5000          # online env steps between checkpoints (a multiple of online.frames_per_batch)
+  offline_interval: 2000  # offline gradient steps between checkpoints
+  resume: true
+
+run_dir: null             # default: outputs/online/<task>/<actor>-<loss>/seed<seed>
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,188 @@
+"""A small grid of offline-to-online rows (recipes/mcnn_online), one after another, with a resumable JSONL cache.
+
+    python recipes/online_grid.py --task door-expert --num-episodes 5 --frames 10000 --offline-steps 2000 \
+        --cache benchmarks/results/online_grid/grid.jsonl
+    python recipes/online_grid.py --report --cache benchmarks/results/online_grid/grid.jsonl \
+        --out docs/online_curves.png
+
+Every row runs at the same budget (offline steps, online env steps, evaluation interval and episode seeds);
+a row already in the cache (same row, task and budget) is skipped, and a row interrupted half-way resumes
+from its own checkpoint (the recipe's), so the command can be stopped and run again at any time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent
+log = logging.getLogger("online_grid")
+
+#: name -> config overrides. The SAC peer is torchrl's sota-implementations/offline_to_online configuration:
+#: MLP TanhNormal actor, SACLoss, no offline phase, 64 optimizer steps per 1000 frames, tau 0.001, raw inputs,
+#: the offline fraction 0.5 annealed to 0 over half of the online frames.
+ROWS: dict[str, dict] = {
+    "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
+    "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
+    "mcnn_td3bc_growth": {"actor": "mcnn", "loss": "td3bc", "growth": {"enabled": True}},
+    "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
+    "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
+    "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
+                 "optim": {"tau": 0.001}, "network": {"input_norm": "none"}, "critic": {"input_norm": "none"},
+                 "anneal": "half"},
+}
+
+
+def _train():
+    name = "mcnn_online_train"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "mcnn_online" / "train.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def row_config(name: str, args) -> dict:
+    cfg = yaml.safe_load((ROOT / "mcnn_online" / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.update(task=args.task, num_episodes=args.num_episodes, num_steps=args.num_steps, seed=args.seed,
+               progress=False, logger={"backend": "csv", "exp_name": name})
+    cfg["offline"]["steps"] = args.offline_steps
+    cfg["online"].update(frames=args.frames, anneal_frames=args.frames, utd=args.utd)
+    cfg["eval"].update(interval=args.eval_interval, episodes=args.eval_episodes, final_episodes=args.eval_episodes)
+    cfg["checkpoint"].update(interval=args.eval_interval, offline_interval=500)
+    for key, value in ROWS[name].items():
+        if key == "anneal":
+            cfg["online"]["anneal_frames"] = args.frames // 2
+        elif isinstance(value, dict):
+            cfg[key].update(value)
+        else:
+            cfg[key] = value
+    cfg["run_dir"] = str(Path(args.run_root) / f"{args.task}-n{args.num_episodes}" / f"{name}-seed{args.seed}")
+    return cfg
+
+
+def budget(args) -> dict:
+    return {"task": args.task, "num_episodes": args.num_episodes, "num_steps": args.num_steps, "seed": args.seed,
+            "offline_steps": args.offline_steps, "frames": args.frames, "utd": args.utd,
+            "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes}
+
+
+def read_cache(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def run_grid(args) -> None:
+    cache = Path(args.cache)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    done = {(r["row"], json.dumps(r["budget"], sort_keys=True)) for r in read_cache(cache)}
+    b = budget(args)
+    for name in args.rows:
+        if (name, json.dumps(b, sort_keys=True)) in done:
+            log.info("%s: in the cache, skipped", name)
+            continue
+        cfg = row_config(name, args)
+        if name == "sac_peer":  # its own budget rule: no offline phase
+            cfg["offline"]["steps"] = 0
+        log.info("%s: running (%s)", name, b)
+        try:
+            final = _train().run(cfg)
+        except NotImplementedError as err:
+            log.warning("%s: not run (%s)", name, err)
+            continue
+        record = {"row": name, "budget": b, "actor": cfg["actor"], "loss": cfg["loss"],
+                  "final_normalized": final["normalized_mean"], "final_success": final["success_rate"],
+                  "counters": final["counters"],
+                  "curve": [{k: r[k] for k in ("frames", "grad_steps", "normalized_mean", "success_rate",
+                                                "wall_seconds")} for r in final["history"]]}
+        with cache.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        log.info("%s: final normalized %.1f", name, final["normalized_mean"])
+
+
+def summarize_row(record: dict) -> dict:
+    """Offline score (online step 0), the dip (lowest score in the first 20% of online steps), the last
+    evaluation's score, and the first online step at >= 80 normalized (None when never reached)."""
+    curve = sorted(record["curve"], key=lambda r: r["frames"])
+    frames = record["budget"]["frames"]
+    start = next((r["normalized_mean"] for r in curve if r["frames"] == 0), math.nan)
+    early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= 0.2 * frames]
+    reach = next((r["frames"] for r in curve if r["normalized_mean"] >= 80), None)
+    return {"row": record["row"], "offline": start, "dip": min(early) if early else math.nan,
+            "last_eval": curve[-1]["normalized_mean"], "final": record["final_normalized"], "steps_to_80": reach,
+            "success_final": record["final_success"], "wall_minutes": curve[-1]["wall_seconds"] / 60}
+
+
+def report(args) -> str:
+    records = read_cache(Path(args.cache))
+    lines = ["| row | actor | loss | offline (step 0) | dip (first 20%) | last eval | final | steps to 80 | "
+             "final success | minutes |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for rec in records:
+        s = summarize_row(rec)
+        lines.append(
+            f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
+            f"{s['last_eval']:.1f} | {s['final']:.1f} | {s['steps_to_80'] if s['steps_to_80'] is not None else 'not reached'} | "
+            f"{s['success_final']:.2f} | {s['wall_minutes']:.1f} |"
+        )
+    table = "\n".join(lines)
+    if args.out and records:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for rec in records:
+            curve = sorted(rec["curve"], key=lambda r: r["frames"])
+            ax.plot([r["frames"] for r in curve], [r["normalized_mean"] for r in curve], marker="o", label=rec["row"])
+        b = records[0]["budget"]
+        ax.set_xlabel("online env steps")
+        ax.set_ylabel(f"normalized score ({b['eval_episodes']} fixed episodes)")
+        ax.set_title(f"{b['task']}, {b['num_episodes']} demos, seed {b['seed']}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.out, dpi=120)
+    return table
+
+
+def main(argv=None) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="door-expert")
+    p.add_argument("--num-episodes", type=int, default=5)
+    p.add_argument("--num-steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--offline-steps", type=int, default=2000)
+    p.add_argument("--frames", type=int, default=10000)
+    p.add_argument("--utd", type=float, default=0.25)
+    p.add_argument("--eval-interval", type=int, default=2000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    p.add_argument("--cache", default="benchmarks/results/online_grid/grid.jsonl")
+    p.add_argument("--run-root", default="outputs/online/grid")
+    p.add_argument("--report", action="store_true", help="print the table (and --out the plot) from the cache")
+    p.add_argument("--out", default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: a shared, loaded machine)")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if args.report:
+        print(report(args))
+    else:
+        run_grid(args)
+
+
+if __name__ == "__main__":
+    main()

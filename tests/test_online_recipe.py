@@ -1,0 +1,193 @@
+"""The offline-to-online recipe end to end on real data (the human door demos), its resume path and its errors."""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "mcnn_online"
+
+
+def _load(name: str, path: Path):
+    if name not in sys.modules:  # both recipes name their helpers utils.py: load under distinct names
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+train = _load("mcnn_online_train", RECIPE / "train.py")
+utils = train.utils
+
+
+def _cfg(tmp_path, name="run", **over):
+    cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.update(task="door-human", num_episodes=3, run_dir=str(tmp_path / name), progress=False,
+               logger={"backend": "csv", "exp_name": "t"})
+    cfg["memory"]["builder"] = "kmeans"
+    cfg["network"]["num_cells"] = [64, 64]
+    cfg["critic"]["num_cells"] = [64, 64]
+    cfg["offline"]["steps"] = 50
+    cfg["online"].update(frames=400, frames_per_batch=200, utd=0.125, anneal_frames=400)
+    cfg["optim"]["batch_size"] = 64
+    cfg["eval"].update(interval=400, episodes=1, final_episodes=1)
+    cfg["checkpoint"].update(interval=200, offline_interval=25, resume=True)
+    for k, v in over.items():
+        if isinstance(v, dict):
+            cfg[k].update(v)
+        else:
+            cfg[k] = v
+    return cfg
+
+
+COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mcnn", "iql"),
+          ("mcnn", "sac")]
+
+
+@pytest.mark.parametrize(("actor", "loss"), COMBOS)
+def test_each_combination_runs_end_to_end(datasets_path, tmp_path, actor, loss):
+    final = train.run(_cfg(tmp_path, actor=actor, loss=loss))
+    saved = json.loads((tmp_path / "run" / "final.json").read_text())
+    assert saved["counters"] == {"offline_steps": 50, "grad_steps": 50 + 2 * 25, "frames": 400, "batches": 2}
+    assert [r["frames"] for r in saved["history"]] == [0, 400]  # eval at step 0, then every 400 env steps
+    scores = [r["normalized_mean"] for r in saved["history"]] + [saved["normalized_mean"]]
+    assert all(torch.isfinite(torch.tensor(scores))), scores
+    assert saved["normalized_mean"] == pytest.approx(final["normalized_mean"])
+    assert saved["seeds"] == [1000]
+    assert list((tmp_path / "run").rglob("*.csv"))
+
+
+def _weights(module) -> dict:
+    return {k: v.detach().clone() for k, v in module.state_dict().items() if isinstance(v, torch.Tensor)}
+
+
+@pytest.mark.parametrize(("actor", "loss", "grow"), [("mcnn", "td3bc", True), ("mcnn", "iql", False),
+                                                  ("mlp_tanh", "sac", False)])
+def test_resume_in_the_online_phase_matches_an_uninterrupted_run(datasets_path, tmp_path, actor, loss, grow):
+    over = dict(actor=actor, loss=loss, online={"frames": 600}, eval={"interval": 0}, logger={"backend": ""},
+                growth={"enabled": grow, "capacity": 1000, "require_success": False})
+    full = train.run(_cfg(tmp_path, "a", **over))
+    ckpt_a = utils.read_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    with pytest.raises(KeyboardInterrupt):  # interrupted after the first online batch, as Ctrl-C would
+        train.run(_cfg(tmp_path, "b", **over), stop_after_batches=1)
+    mid = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert mid["phase"] == "online" and mid["counters"]["frames"] == 200 and mid["online"]["size"] == 200
+    resumed = train.run(_cfg(tmp_path, "b", **over))
+    ckpt_b = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert ckpt_b["counters"] == ckpt_a["counters"] == {"offline_steps": 50, "grad_steps": 125, "frames": 600,
+                                                        "batches": 3}
+    assert set(ckpt_b["loss"]) == set(ckpt_a["loss"])
+    for key, value in ckpt_a["loss"].items():  # actor, critics, target networks, memories: the same values
+        torch.testing.assert_close(ckpt_b["loss"][key], value, rtol=0, atol=0, msg=key)
+    online_a = TensorDict(ckpt_a["online"]["data"], [600])
+    online_b = TensorDict(ckpt_b["online"]["data"], [600])
+    assert (online_a == online_b).all()  # the same transitions collected, in the same order
+    assert resumed["normalized_mean"] == full["normalized_mean"]
+    if grow:  # every completed episode (3 x 200 steps) was added to the bank, in the live and the target copies
+        filled = [v for k, v in ckpt_a["loss"].items() if k.endswith("memory_bank.num_filled")]
+        assert filled and all(int(v) == int(filled[0]) for v in filled), filled
+        offline_n = [v for k, v in ckpt_a["loss"].items() if k.endswith("memory_bank.num_offline")][0]
+        assert int(filled[0]) == int(offline_n) + 600
+
+
+def test_resume_in_the_offline_phase(datasets_path, tmp_path):
+    over = dict(online={"frames": 200}, eval={"interval": 0}, logger={"backend": ""})
+    train.run(_cfg(tmp_path, "a", **over))
+    cfg = _cfg(tmp_path, "b", **over)
+    short = copy.deepcopy(cfg)
+    short["offline"]["steps"] = 25  # stop after the offline checkpoint at step 25, then extend (a resumable key)
+    short["online"]["frames"] = 0
+    short["eval"]["interval"] = 0
+    train.run(short)
+    assert utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")["counters"]["offline_steps"] == 25
+    train.run(cfg)
+    a = utils.read_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    b = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert a["counters"] == b["counters"]
+
+
+def test_offline_and_online_batches_concatenate(datasets_path, tmp_path):
+    """The offline transitions and a collector batch reduce to the same keys, shapes and dtypes."""
+    cfg = _cfg(tmp_path)
+    ds = utils.offline.make_dataset(cfg)
+    offline_rb = utils.make_offline_buffer(cfg, ds)
+    env = utils.make_env(ds.task)
+    agent = utils.make_agent(cfg, ds, env.action_spec)
+    env.close()
+    rb = utils.make_replay_buffer(cfg, offline_rb)
+    collector = utils.make_collector(cfg, ds, agent, 0, 200)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert {"collector", "step_count"} <= set(batch.keys()) and ("memory", "weight") in batch.keys(True)
+    online = utils.common_keys(batch)
+    rb.extend(online)
+    mixed = utils.sample(rb, cfg, frames=0)  # offline fraction 0.5 at step 0: 32 offline + 32 online rows
+    assert mixed.shape == (64,) and set(mixed.keys(True, True)) == set(utils.TRANSITION_KEYS)
+    # the online half is the collected data (its rows are among the batch's observations)
+    half = mixed["observation"][32:]
+    assert ((half[:, None] == online["observation"][None]).all(-1).any(-1)).all()
+    off = offline_rb.sample(4)
+    for key in utils.TRANSITION_KEYS:
+        assert off[key].dtype == online[key].dtype and off[key].shape[1:] == online[key].shape[1:], key
+    # the annealed fraction: 0 after anneal_frames, then every row is online
+    assert utils.offline_fraction(cfg, 400) == 0.0 and utils.offline_fraction(cfg, 200) == 0.25
+    only_online = utils.sample(rb, cfg, frames=400)
+    assert ((only_online["observation"][:, None] == online["observation"][None]).all(-1).any(-1)).all()
+    # an offline dataset's extra key (the loader's "episode", a TensorDictReplayBuffer's "index") is dropped
+    with pytest.raises(KeyError, match="lack"):
+        utils.common_keys(batch.exclude(("next", "terminated")))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("actor", "resnet", "'actor'"),
+        ("loss", "ppo", "'loss'"),
+        (("online", "utd"), 0, "'online.utd'"),
+        (("online", "offline_fraction"), 1.5, "'online.offline_fraction'"),
+        (("online", "frames_per_batch"), 0, "'online.frames_per_batch'"),
+        (("online", "frames"), 300, "'online.frames'.*multiple"),
+        (("eval", "interval"), 300, "'eval.interval'.*multiple"),
+        (("growth", "enabled"), True, "'growth.enabled'"),  # with actor=mlp (set below)
+        (("lamda_schedule", "kind"), "cosine", "'lamda_schedule.kind'"),
+        (("optim", "tau"), 0.0, "'optim.tau'"),
+        (("critic", "input_norm"), "l2", "'critic.input_norm'"),
+        (("network", "num_cells"), [0], "'network.num_cells'"),
+        ("device", "tpu", "'device'"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, key, value, match):
+    cfg = _cfg(tmp_path, actor="mlp" if key == ("growth", "enabled") else "mcnn")
+    if isinstance(key, tuple):
+        cfg[key[0]][key[1]] = value
+    else:
+        cfg[key] = value
+    with pytest.raises(ValueError, match=match):
+        train.run(cfg)
+    assert not (tmp_path / "run").exists()  # nothing written before the config is checked
+
+
+def test_deterministic_loss_needs_a_deterministic_actor(tmp_path):
+    with pytest.raises(ValueError, match="'actor'/'loss'.*actor=mcnn or mlp"):
+        train.run(_cfg(tmp_path, actor="mlp_tanh", loss="td3bc"))
+    with pytest.raises(ValueError, match="'actor'/'loss'.*mlp_tanh"):
+        train.run(_cfg(tmp_path, actor="mlp", loss="iql"))
+
+
+def test_resume_with_another_config_is_refused(datasets_path, tmp_path):
+    over = dict(online={"frames": 200}, eval={"interval": 0}, logger={"backend": ""})
+    train.run(_cfg(tmp_path, **over))
+    changed = _cfg(tmp_path, **over)
+    changed["optim"]["lr"] = 1e-3
+    with pytest.raises(ValueError, match="optim.lr"):
+        train.run(changed)
