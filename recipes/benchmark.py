@@ -48,6 +48,7 @@ INTERP_LAMBDAS = [0.0, 0.3, 1.0, 3.0, 10.0, 1e9]  # 0: 1-NN exactly; 1e9: MLP-BC
 
 ADROIT_SIZES = [5, 10, 25, 100]
 MAZE_SIZES = [10_000, 100_000, 1_000_000]
+BACKBONES_CACHE = ROOT / "benchmarks" / "results" / "backbones.jsonl"
 
 
 def _cells(grid: str, quick: bool) -> list[dict]:
@@ -59,6 +60,8 @@ def _cells(grid: str, quick: bool) -> list[dict]:
         ]
     if grid == "ablations":
         return [{"task": "door-expert", "num_episodes": 10}]
+    if grid == "backbones":
+        return _backbone_cells()
     if grid == "early_stop":
         return [c for c in _cells("main", False) if not c["task"].startswith("pointmaze")]
     if grid == "select":  # the few-demo cells first: a partial run covers what matters most
@@ -138,6 +141,10 @@ def _jobs(args) -> list[dict]:
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
         for cell in _custom_cells(args) or _cells(grid, args.quick):
+            if grid == "backbones":
+                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+                jobs += _backbone_jobs(args, cell, episodes)
+                continue
             if grid == "select":  # one job per cell: its seeds are pooled for the choice of k, lambda and step
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
@@ -164,7 +171,7 @@ def _jobs(args) -> list[dict]:
     defaults = _base_cfg(args)
     unique: dict[str, dict] = {}
     for j in jobs:
-        j["steps"] = args.steps
+        j["steps"] = j.get("steps", args.steps)
         j["val_episodes"] = args.val_episodes
         # overrides equal to the default config are dropped, so the paper setting that several ablation
         # tables share is trained once and reported in each of them
@@ -537,6 +544,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")
+    bb = [r for r in rows if r["grid"] == "backbones"]
+    if bb:
+        lines += _backbones_section(bb, main)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     _plots(cells, summary, main, out.parent)
@@ -842,7 +852,7 @@ def _prebuild(jobs) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "all"], default="main")
+    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "backbones", "all"], default="main")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
     p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")
@@ -860,7 +870,18 @@ def main(argv=None) -> None:
     p.add_argument("--ablation-seeds", type=int, default=2)
     p.add_argument("--ablation-episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "results" / "grid.jsonl")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="the JSONL cache (default benchmarks/results/grid.jsonl; backbones.jsonl for --grid backbones)")
+    p.add_argument("--backbones-cache", type=Path, default=BACKBONES_CACHE,
+                   help="the backbones grid's cache, also read for the report's Backbones section")
+    p.add_argument("--methods", nargs="+", default=None, help="backbones grid: only these methods (and nn1 if named)")
+    p.add_argument("--diffusion-steps", type=int, default=None, help="backbones grid: diffusion steps (else --steps)")
+    p.add_argument("--bet-steps", type=int, default=None, help="backbones grid: BeT steps (else --steps)")
+    p.add_argument("--bet-trunk", choices=["official", "small"], default="official",
+                   help="backbones grid: official 6x6x120 or small 4x4x72 minGPT trunk")
+    p.add_argument("--diffusion-lr", type=float, default=None, help="backbones grid: diffusion lr (else the group's)")
+    p.add_argument("--bet-lr", type=float, default=None, help="backbones grid: BeT lr (else the group's 5.5e-5)")
+    p.add_argument("--snapshots", type=int, default=4, help="backbones grid: validation snapshots per run")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--limit", type=int, default=None, help="run at most this many new jobs")
@@ -868,6 +889,12 @@ def main(argv=None) -> None:
     if args.out_dir is not None:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         args.cache, args.out = args.out_dir / "grid.jsonl", args.out_dir / "results.md"
+        args.backbones_cache = args.out_dir / "backbones.jsonl"
+    if args.cache is None:
+        args.cache = ROOT / "benchmarks" / "results" / "grid.jsonl"
+    main_cache = args.cache  # the report reads both caches; new backbone rows go to their own file
+    if args.grid == "backbones" and not args.quick:
+        args.cache = args.backbones_cache
     if args.quick:
         args.steps, args.seeds, args.adroit_episodes, args.maze_episodes, args.val_episodes = 2000, [0], 10, 10, 5
         args.cache = args.cache.with_name("grid_quick.jsonl")
@@ -897,10 +924,19 @@ def main(argv=None) -> None:
                     rows.append(r)
                     log.info("%s %s seed %s: %.1f (%.0fs)", " ".join(_cell_name(r["cell"])), r["method"], r["seed"],
                              r["normalized_mean"], r["seconds"])
+    others = [main_cache, args.backbones_cache]
+    for path in dict.fromkeys(p for p in others if p != args.cache and p.exists()):
+        rows += [json.loads(line) for line in path.read_text().splitlines()]
     write_report(rows, args.out, command, args)
 
 
 def _run(job: dict) -> list[dict]:
+    if job["grid"] == "backbones":  # one failing job is logged and left uncached (a rerun retries it)
+        try:
+            return run_backbone_job(job)
+        except Exception:
+            log.exception("job %s failed", job["key"])
+            return []
     return run_select_cell(job) if job["grid"] == "select" else run_job(job)
 
 
@@ -913,6 +949,284 @@ class _Serial:
 
     def imap_unordered(self, fn, it):
         return map(fn, it)
+
+
+
+# ----------------------------------------------------------------------------- backbones grid (issue 10)
+BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
+                         "bet_interp", "torchrl_diffusion")
+SMALL_BET_TRUNK = {"backbone.n_layer": 4, "backbone.n_head": 4, "backbone.n_embd": 72}  # Chi et al.'s BeT baseline
+
+
+def _backbone_cells() -> list[dict]:
+    """The issue's cells, the few-demo door cell first (a partial run covers it), the 25-demo cells last."""
+    return [{"task": "door-expert", "num_episodes": 10}, {"task": "pen-expert", "num_episodes": 10},
+            {"task": "door-human", "num_episodes": None}, {"task": "pointmaze-umaze", "num_steps": 100_000},
+            {"task": "door-expert", "num_episodes": 25}, {"task": "pen-expert", "num_episodes": 25}]
+
+
+def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
+    """nn1 once per cell (nothing trained), then every backbone method per seed (seed-major: seed 0 first)."""
+    methods = [m for m in BACKBONE_GRID_METHODS if not args.methods or m in args.methods]
+    jobs = []
+    if not args.methods or "nn1" in args.methods:
+        jobs.append(dict(grid="backbones", cell=cell, method="nn1", seed=0, episodes=episodes, overrides={}, steps=0))
+    for seed in args.seeds:
+        for method in methods:
+            over: dict = {}
+            if method in ("bet", "mcnn_bet", "bet_interp"):
+                steps = args.bet_steps or args.steps
+                if args.bet_trunk == "small":
+                    over.update(SMALL_BET_TRUNK)
+                if args.bet_lr is not None:
+                    over["optim.lr"] = args.bet_lr
+            else:
+                steps = args.diffusion_steps or args.steps
+                if args.diffusion_lr is not None:
+                    over["optim.lr"] = args.diffusion_lr
+            jobs.append(dict(grid="backbones", cell=cell, method=method, seed=seed, episodes=episodes, overrides=over,
+                             steps=steps, snapshots=args.snapshots))
+    return jobs
+
+
+def _backbone_cfg(job: dict) -> dict:
+    import utils
+
+    cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
+    cfg.pop("defaults", None)
+    utils.apply_backbone(cfg, utils.method_backbone(job["method"]))
+    cfg["optim"]["steps"] = job["steps"]
+    cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
+               num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
+    cfg["interp"]["lambdas"] = list(INTERP_LAMBDAS)
+    cfg["select"].update(mode="rollout", early_stop=True, val_episodes=job["val_episodes"], val_seed=VAL_SEED,
+                         interval=max(job["steps"] // max(job.get("snapshots") or 4, 1), 1))
+    for k, v in job["overrides"].items():
+        _set(cfg, k, v)
+    utils.validate_config(cfg)
+    return cfg
+
+
+def run_backbone_job(job: dict) -> list[dict]:
+    """One backbone method, one seed: the last score and the best-on-validation one (CORL's last and best).
+
+    Training takes a snapshot every ``select.interval`` steps, each scored on the validation seeds
+    (``VAL_SEED``...). *Last*: the weights after the last step (for a variant, with lambda chosen on the
+    validation seeds around them). *Best*: the recipe's :func:`select_policy` (the best snapshot; for a
+    variant, then its lambda on the validation seeds). Both are scored on the eval seeds (``EVAL_SEED``...).
+    """
+    import torch
+    import utils
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    cfg = _backbone_cfg(job)
+    ds = _dataset(cfg)
+    base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
+    base.update(n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes, overrides=job["overrides"],
+                input_norm=cfg["network"]["input_norm"], lr=cfg["optim"]["lr"], val_episodes=job["val_episodes"])
+    torch.manual_seed(job["seed"])
+    policy, loss, _ = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
+    if loss is None:  # nn1
+        result, diag = utils.run_eval(policy, ds, job["episodes"], EVAL_SEED)
+        return [{**base, "method": job["method"], **utils.summarize(result), **diag,
+                 "seconds": time.perf_counter() - t0}]
+    rb = utils.make_replay_buffer(ds, cfg, job["method"], seed=job["seed"])
+    snapshots, val, spent = utils.Snapshots(None), {}, [0.0]
+
+    def eval_fn(step):
+        t = time.perf_counter()
+        snapshots.save(step, policy)
+        val[step] = utils.rollout_scores(policy, ds, cfg)
+        spent[0] += time.perf_counter() - t
+        return {"validation_normalized": val[step]}
+
+    t_train = time.perf_counter()
+    history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
+                                 eval_fn=eval_fn, eval_interval=int(cfg["select"]["interval"]), resume=False,
+                                 **utils.backbone_optimizer(cfg, job["method"]))
+    step_ms = 1000 * (time.perf_counter() - t_train - spent[0]) / job["steps"]
+    variant = job["method"] in utils.INTERP_BACKBONE_METHODS
+    last_extra = {}
+    if variant:  # the last step's network, lambda chosen on the validation seeds
+        table = utils.rollout_variant_table(policy, ds, cfg)
+        from torchrl_mcnn.selection import choose_candidate
+
+        chosen = utils.parse_candidate(choose_candidate(table, higher_is_better=True))
+        last_policy = utils.backbone_variant(policy, ds, cfg, lamda=chosen["lamda"])
+        last_extra = {"lamda": chosen["lamda"], "validation_variant": table}
+    else:
+        last_policy = policy
+    result, diag = utils.run_eval(last_policy, ds, job["episodes"], EVAL_SEED)
+    last = {**utils.summarize(result), **diag}
+    if variant and last_policy is policy:
+        utils.backbone_variant(policy, ds, cfg, lamda=utils.NETWORK_ONLY)
+    best_policy, selection = utils.select_policy(job["method"], policy, ds, cfg, job["seed"], snapshots, val)
+    chosen = selection["chosen"]
+    if chosen["step"] == job["steps"] and (not variant or chosen.get("lamda") == last_extra.get("lamda")):
+        best = {k: last[k] for k in last}  # the same weights (and lambda), reseeded: the same episodes
+    else:
+        r, d = utils.run_eval(best_policy, ds, job["episodes"], EVAL_SEED)
+        best = {**utils.summarize(r), **d}
+    return [{**base, "method": job["method"], **last, **last_extra, "best": best, "best_step": chosen["step"],
+             "best_lamda": chosen.get("lamda"), "validation": {str(k): v for k, v in val.items()},
+             "selection": {k: v for k, v in selection.items() if k != "chosen"}, "step_ms": step_ms,
+             "history": history, "train_seconds": time.perf_counter() - t_train, "seconds": time.perf_counter() - t0}]
+
+
+BB_LABEL = {"nn1": "1-NN", "diffusion_bc": "Diffusion-BC (eps)", "diffusion_bc_x0": "Diffusion-BC (x0)",
+            "torchrl_diffusion": "TorchRL DiffusionActor (as shipped)", "mcnn_diffusion": "MCNN+Diffusion",
+            "diffusion_interp": "Diffusion variant (every point a memory)", "bet": "BeT", "mcnn_bet": "MCNN+BeT",
+            "bet_interp": "BeT variant (every point a memory)"}
+BB_OFFICIAL = {"diffusion": "1M steps, lr 3e-5 (Adam), batch 256", "bet": "1M steps, AdamW lr 5.5e-5 wd 2e-4, batch 256, 6x6x120 trunk"}
+
+
+def _prefix(rows: list[dict], n: int) -> list[dict]:
+    """Rows cut to their first ``n`` eval episodes (the same seeds: EVAL_SEED, EVAL_SEED + 1, ...)."""
+    out = []
+    for r in rows:
+        per = (r["normalized_per_episode"] or [])[:n]
+        out.append({**r, "normalized_per_episode": per, "normalized_mean": float(np.mean(per)) if per else math.nan})
+    return out
+
+
+def _best_rows(rows: list[dict]) -> list[dict]:
+    return [{**r, **r["best"], "seed": r["seed"]} if r.get("best") else r for r in rows]
+
+
+def _trunk(r: dict) -> str:
+    o = r.get("overrides") or {}
+    if r["method"] in ("bet", "mcnn_bet", "bet_interp"):
+        return f"{o.get('backbone.n_layer', 6)}x{o.get('backbone.n_head', 6)}x{o.get('backbone.n_embd', 120)}"
+    return ""
+
+
+def _step_times() -> list[str]:
+    """The backbones' training-step times from benchmarks/results/{diffusion,bet}.json (measured by benchmarks/)."""
+    out = []
+    for name in ("diffusion", "bet"):
+        path = ROOT / "benchmarks" / "results" / f"{name}.json"
+        if not path.exists():
+            continue
+        data = json.loads(path.read_text())
+        if name == "diffusion" and "cpu" in data:
+            t = data["cpu"]["train_step_ms"]
+            out.append("  - `benchmarks/results/diffusion.json` (batch 256, 1 thread): "
+                       + ", ".join(f"{k} {v:.1f} ms" for k, v in t.items()) + ".")
+        if name == "bet":
+            out.append("  - `benchmarks/results/bet.json` (batch 256, window 10, 1 thread, machine loaded): "
+                       + "; ".join(f"{t['trunk']}: BeT {t['bet_step_ms']:.0f} ms, MCNN+BeT {t['mcnn_bet_step_ms']:.0f} ms"
+                                   for t in data.get("train", [])) + ".")
+    return out
+
+
+def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
+    """Diffusion and BeT backbones (issue 10): last and best-on-validation scores, targets, beside the MLP rows."""
+    cells, by = _group(bb)
+    _, main_by = _group(main)
+    planned = [json.dumps(c, sort_keys=True) for c in _backbone_cells()]
+    have = {(c, m): len(by.get((c, m), [])) for c in planned for m in BACKBONE_GRID_METHODS}
+    missing = [f"{' '.join(_cell_name(json.loads(c)))}: " + ", ".join(
+        f"{m} ({have[(c, m)]}/3 seeds)" for m in BACKBONE_GRID_METHODS if have[(c, m)] < 3) for c in planned
+        if any(have[(c, m)] < 3 for m in BACKBONE_GRID_METHODS)]
+    steps = {}
+    for r in bb:
+        if r["method"] != "nn1":
+            steps.setdefault("bet" if r["method"] in ("bet", "mcnn_bet", "bet_interp") else "diffusion", set()).add(
+                (r["steps"], r["lr"], _trunk(r)))
+    lines = ["## Backbones (diffusion and behaviour transformers)", "",
+             "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
+             "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
+             "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input `isotropic` (memories "
+             "searched z-scored), trained on the CPU with 1 torch thread while another grid used the second core.", "",
+             f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "
+             f"as the other grids; the MLP rows below are cut to the same first episodes, so every row is paired). "
+             f"Validation: {sorted({r.get('val_episodes') for r in bb if r.get('val_episodes')})} episodes from "
+             f"{VAL_SEED} per snapshot and per lambda candidate.",
+             "- **Last** = the weights after the last step; **best** = the snapshot with the best validation score "
+             "(CORL's last and best). For the variants, lambda is chosen on the validation seeds from "
+             f"{INTERP_LAMBDAS} (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the last / the best network.",
+             "- Step budgets used (steps, lr, trunk): "
+             + "; ".join(f"{k}: " + ", ".join(f"{s} steps lr {lr:g}" + (f" trunk {tr}" if tr else "")
+                                              for s, lr, tr in sorted(v)) for k, v in steps.items())
+             + ". Official: diffusion " + BB_OFFICIAL["diffusion"] + "; BeT " + BB_OFFICIAL["bet"]
+             + ". These budgets are a small fraction of the official ones, so the backbone rows are far from converged; "
+               "the trunk 4x4x72 is the small CPU trunk (Chi et al.'s BeT baseline), not the official 6x6x120.",
+             "- Measured training-step times (ms per batch-256 step, in these runs, validation excluded; the machine "
+             "was loaded): " + ", ".join(
+                 f"{BB_LABEL[m]} {_fmt(_mean(by_m, 'step_ms'), 0)}" for m in BACKBONE_GRID_METHODS
+                 if (by_m := [r for r in bb if r['method'] == m and r.get('step_ms')])) + ".",
+             *_step_times(),
+             f"- Versions: {_versions()}.",
+             ("- Not yet run or partial: " + "; ".join(missing) + "." if missing else "- Every planned cell is complete."),
+             "",
+             "| task | data | method | steps | last ± se | best ± se | per-seed last | per-seed best | success last/best "
+             "| w eval | eval w>0.01 | eval w>0.5 | median d eval | lambda last/best | ms/step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    stats = {}
+    for c in cells:
+        task, size = _cell_name(json.loads(c))
+        n_eval = min(r["episodes"] for r in bb if json.dumps(r["cell"], sort_keys=True) == c)
+        for m in ("nn1", *BACKBONE_GRID_METHODS):
+            rs = sorted(by.get((c, m), []), key=lambda r: r["seed"])
+            if not rs:
+                continue
+            s, b = _stats(rs), _stats(_best_rows(rs))
+            stats[(c, m)] = (rs, s, b)
+            lam = (f"{', '.join(_fmt(r.get('lamda'), 1) for r in rs)} / {', '.join(_fmt(r.get('best_lamda'), 1) for r in rs)}"
+                   if m.endswith("_interp") else "")
+            trunk = f" ({_trunk(rs[0])})" if _trunk(rs[0]) else ""
+            if m == "nn1":
+                best_cell, per_best, succ = "–", "–", f"{_fmt(100 * s['success'], 0)}%"
+            else:
+                best_cell, per_best = f"{_fmt(b['mean'])} ± {_fmt(b['se'])}", ", ".join(_fmt(x) for x in b["per_seed"])
+                succ = f"{_fmt(100 * s['success'], 0)}% / {_fmt(100 * b['success'], 0)}%"
+            lines.append(
+                f"| {task} | {size} | {BB_LABEL[m]}{trunk} | {rs[0]['steps']} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | "
+                f"{best_cell} | {', '.join(_fmt(x) for x in s['per_seed'])} | {per_best} | {succ} | "
+                f"{_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {lam} | "
+                f"{_fmt(_mean(rs, 'step_ms'), 0)} |")
+        for m in ("mlp_bc", "mcnn", "mcnn_interp"):  # the existing MLP rows of the cell, same first eval episodes
+            rs = sorted(main_by.get((c, m), []), key=lambda r: r["seed"])
+            if rs:
+                s = _stats(_prefix(rs, n_eval))
+                lines.append(
+                    f"| {task} | {size} | {METHOD_LABEL[m]} (main grid, first {n_eval} episodes) | {rs[0]['steps']} | "
+                    f"{_fmt(s['mean'])} ± {_fmt(s['se'])} | – | {', '.join(_fmt(x) for x in s['per_seed'])} | – | "
+                    f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | "
+                    f"{_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | – | – |")
+    lines += ["", "### Targets (reported whichever way they fall)", ""]
+    for c in cells:
+        cname = " ".join(_cell_name(json.loads(c)))
+        for a, bname in (("mcnn_diffusion", "diffusion_bc"), ("mcnn_bet", "bet")):
+            if (c, a) not in stats or (c, bname) not in stats:
+                lines.append(f"- {cname}: {BB_LABEL[a]} >= {BB_LABEL[bname]}: not measured (rows missing).")
+                continue
+            for which, pick in (("last", lambda r: r), ("best", lambda r: _best_rows([r])[0])):
+                ra = {r["seed"]: pick(r) for r in stats[(c, a)][0]}
+                rb = {r["seed"]: pick(r) for r in stats[(c, bname)][0]}
+                seeds = sorted(set(ra) & set(rb))
+                diffs = [ra[s]["normalized_mean"] - rb[s]["normalized_mean"] for s in seeds]
+                d, se = _paired([ra[s] for s in seeds], [rb[s] for s in seeds])
+                ok = all(x >= -TOL for x in diffs)
+                lines.append(f"- {cname}, {which}: {BB_LABEL[a]} - {BB_LABEL[bname]} per seed "
+                             f"{', '.join(f'seed {s}: {x:+.1f}' for s, x in zip(seeds, diffs, strict=True))} "
+                             f"(paired over episodes {_fmt(d)} ± {_fmt(se)}): **{'met' if ok else 'not met'}** "
+                             f"on {len(seeds)} seed(s).")
+        for v, parents in (("diffusion_interp", ("nn1", "diffusion_bc", "diffusion_bc_x0")), ("bet_interp", ("nn1", "bet"))):
+            have_p = [p for p in parents if (c, p) in stats]
+            if (c, v) not in stats or not have_p:
+                lines.append(f"- {cname}: {BB_LABEL[v]} >= max({', '.join(BB_LABEL[p] for p in parents)}): not measured.")
+                continue
+            for which, idx in (("last", 1), ("best", 2)):
+                vs = stats[(c, v)][idx]["mean"]
+                ps = {p: stats[(c, p)][1 if p == "nn1" else idx]["mean"] for p in have_p}
+                top = max(ps, key=ps.get)
+                ok = vs >= ps[top] - TOL
+                lines.append(f"- {cname}, {which}: {BB_LABEL[v]} {_fmt(vs)} vs max({', '.join(f'{BB_LABEL[p]} {_fmt(x)}' for p, x in ps.items())}) "
+                             f"= {_fmt(ps[top])}: **{'met' if ok else 'not met'}**"
+                             + ("" if len(have_p) == len(parents) else f" (missing: {', '.join(p for p in parents if p not in have_p)})") + ".")
+    return lines + [""]
 
 
 if __name__ == "__main__":
