@@ -1,0 +1,177 @@
+"""The offline recipe with the diffusion and BeT backbones: every method end to end, resume, config errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "mcnn_offline"
+sys.path.insert(0, str(RECIPE))
+import train  # noqa: E402
+import utils  # noqa: E402
+
+TINY_BET = {"n_layer": 1, "n_head": 2, "n_embd": 16, "window": 3, "num_bins": 8, "kmeans_iters": 5}
+
+
+def _cfg(tmp_path, method: str, **over) -> dict:
+    cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.pop("defaults")
+    utils.apply_backbone(cfg, utils.method_backbone(method))
+    cfg.update(
+        task="door-human", num_episodes=3, method=method, run_dir=str(tmp_path / method), progress=False,
+        eval={"interval": 0, "episodes": 1, "seed": 1000, "final_episodes": 1},
+        checkpoint={"interval": 10, "resume": True}, logger={"backend": ""},
+    )
+    cfg["optim"].update(steps=24, batch_size=32)
+    cfg["select"].update(interval=12, val_episodes=1)
+    cfg["interp"]["lambdas"] = [0.0, 1.0e9]
+    if method in utils.BET_METHODS:
+        cfg["backbone"].update(TINY_BET)
+        cfg["optim"]["lr"] = 1e-3
+    if method == "torchrl_diffusion":
+        cfg["backbone"]["torchrl_num_steps"] = 5  # its 100 shipped steps cost ~7 s per door episode
+    cfg.update(over)
+    return cfg
+
+
+@pytest.mark.parametrize("method", utils.BACKBONE_METHODS)
+def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
+    final = train.run(_cfg(tmp_path, method))
+    saved = json.loads((tmp_path / method / "final.json").read_text())
+    assert saved["seeds"] == [1000] and math.isfinite(saved["normalized_mean"])
+    assert saved["normalized_mean"] == pytest.approx(final["normalized_mean"])
+    assert saved["selection"]["chosen"]["step"] in (12, 24)  # early stopping on the validation seeds
+    if method in ("mcnn_diffusion", "mcnn_bet") or method in utils.INTERP_BACKBONE_METHODS:
+        assert {"w_eval_mean", "w_eval_gt_001", "w_eval_gt_05", "d_eval_median"} <= set(saved)
+        assert 0.0 <= saved["w_eval_mean"] <= 1.0
+    if method in utils.INTERP_BACKBONE_METHODS:
+        table = saved["selection"]["validation_variant"]
+        assert set(table) == {"k=1,lamda=0", "k=1,lamda=1e+09"}
+        assert saved["selection"]["chosen"]["lamda"] in (0.0, 1e9)
+        if saved["selection"]["chosen"]["lamda"] == 0.0:  # lambda 0: every action is the nearest data point's
+            assert saved["w_eval_mean"] == 1.0 and saved["w_eval_gt_05"] == 1.0
+
+
+def test_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, "bet_interp")
+    ds = utils.make_dataset(cfg)
+    bet, _, _ = utils.make_policy("bet_interp", ds, cfg, seed=0)
+    nn1, _, _ = utils.make_policy("nn1", ds, cfg, seed=0)
+    from tensordict import TensorDict
+
+    from torchrl_mcnn.data.windows import EpisodeWindows
+
+    batch = EpisodeWindows(ds.data, TINY_BET["window"])[torch.arange(0, 300, 7)]
+    zero = utils.backbone_variant(bet, ds, cfg, lamda=0.0)
+    td = TensorDict({"observation_window": batch["observation_window"]}, batch.batch_size)
+    want = nn1(TensorDict({"observation": batch["observation_window"][:, -1]}, batch.batch_size))["action"]
+    torch.testing.assert_close(zero(td.clone())["action"], want.clamp(-1, 1))
+    far = utils.backbone_variant(bet, ds, cfg, lamda=1e9)
+    off_data = td.clone()
+    off_data["observation_window"] = off_data["observation_window"] + 0.05  # not exactly at a memory: w = 0
+    bet.eval()  # no dropout: the variant is built in eval mode
+    bet.set_seed(3)
+    far.set_seed(3)
+    torch.testing.assert_close(far(off_data.clone())["action"], bet(off_data.clone())["action"])
+
+
+@pytest.mark.parametrize("method", ["mcnn_diffusion", "bet"])
+def test_resume_gives_the_same_weights(datasets_path, tmp_path, method):
+    cfg = _cfg(tmp_path, method)
+    ds = utils.make_dataset(cfg)
+
+    def fresh():
+        torch.manual_seed(0)
+        policy, loss, _ = utils.make_policy(method, ds, cfg, seed=0)
+        return policy, loss, utils.make_replay_buffer(ds, cfg, method)
+
+    kw = dict(steps=12, lr=1e-3, checkpoint_interval=5, progress=False, **utils.backbone_optimizer(cfg, method))
+    policy_a, loss_a, rb_a = fresh()
+    torch.manual_seed(123)
+    utils.train_policy(policy_a, loss_a, rb_a, run_dir=tmp_path / "a", **kw)
+    policy_b, loss_b, rb_b = fresh()
+    torch.manual_seed(123)
+    utils.train_policy(policy_b, loss_b, rb_b, run_dir=tmp_path / "b", max_steps_this_call=7, **kw)
+    saved = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    assert saved["step"] == 7
+    torch.manual_seed(999)  # the checkpoint restores the RNG
+    policy_c, loss_c, rb_c = fresh()
+    utils.train_policy(policy_c, loss_c, rb_c, run_dir=tmp_path / "b", **kw)
+    state_a, state_c, state_0 = policy_a.state_dict(), policy_c.state_dict(), fresh()[0].state_dict()
+    assert state_a.keys() == state_c.keys()
+    moved = False
+    for k, a in state_a.items():
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, state_c[k]), k
+            moved |= a.is_floating_point() and not torch.equal(a, state_0[k])
+    assert moved  # training changed the weights, so the comparison is not between two initial networks
+
+
+def test_loss_total_sums_every_loss_entry_and_refuses_none():
+    from tensordict import TensorDict
+
+    out = TensorDict({"loss_bin": torch.tensor(2.0), "loss_offset": torch.tensor(0.5), "offset_mse": torch.tensor(9.0)})
+    assert float(utils.loss_total(out)) == 2.5
+    with pytest.raises(KeyError, match="no 'loss_\\*' entry.*offset_mse"):
+        utils.loss_total(TensorDict({"offset_mse": torch.tensor(1.0)}))
+
+
+def test_backbone_config_errors_name_the_key(tmp_path):
+    cfg = _cfg(tmp_path, "bet")
+    cfg["backbone"]["n_layers"] = 2  # a typo of n_layer
+    with pytest.raises(ValueError, match="'backbone.n_layers' is not a setting of backbone 'bet'.*n_layer"):
+        utils.validate_config(cfg)
+    cfg = _cfg(tmp_path, "mcnn_diffusion")
+    with pytest.raises(ValueError, match="'backbone' is 'diffusion', but method=bet needs backbone=bet"):
+        utils.validate_config({**cfg, "method": "bet"})
+    cfg["backbone"]["num_steps"] = 0
+    with pytest.raises(ValueError, match="'backbone.num_steps' must be a positive integer"):
+        utils.validate_config(cfg)
+    cfg = _cfg(tmp_path, "bet", backbone={**_cfg(tmp_path, "bet")["backbone"], "n_embd": 30, "n_head": 4})
+    with pytest.raises(ValueError, match="'backbone.n_embd'.*multiple of the number of heads"):
+        utils.validate_config(cfg)
+    cfg = _cfg(tmp_path, "bet")
+    cfg["backbone"]["lamda"] = -1.0
+    with pytest.raises(ValueError, match="'backbone.lamda' must be a finite number >= 0"):
+        utils.validate_config(cfg)
+    cfg = _cfg(tmp_path, "bet_interp")
+    cfg["select"]["mode"] = "holdout"
+    with pytest.raises(ValueError, match="'select.mode' is 'holdout', but bet_interp.*select.mode=rollout"):
+        utils.validate_config(cfg)
+    with pytest.raises(ValueError, match="Config key 'backbone' is 'gpt'; the groups are bet, diffusion, mlp"):
+        utils.apply_backbone({}, "gpt")
+    plain = _cfg(tmp_path, "bet")
+    plain.pop("backbone")  # a config from before the groups
+    with pytest.raises(ValueError, match="'backbone' is missing: method=bet needs backbone=bet"):
+        utils.validate_config(plain)
+
+
+def test_hydra_groups_compose_and_the_default_is_unchanged():
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(RECIPE), version_base=None):
+        default = OmegaConf.to_container(compose(config_name="config"), resolve=True)
+        bet = OmegaConf.to_container(compose(config_name="config", overrides=["method=bet", "backbone=bet"]))
+        diff = OmegaConf.to_container(compose(config_name="config", overrides=[
+            "method=mcnn_diffusion", "backbone=diffusion", "backbone.num_steps=3"]))
+        typo = OmegaConf.to_container(compose(config_name="config", overrides=[
+            "method=bet", "backbone=bet", "+backbone.windows=4"]))
+    plain = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    assert default["backbone"] == {"name": "mlp"} and default["optim"] == plain["optim"]
+    assert default["interp"]["lambdas"][-1] == 1e9 == plain["interp"]["lambdas"][-1]
+    assert (bet["backbone"]["n_layer"], bet["backbone"]["n_head"], bet["backbone"]["n_embd"]) == (6, 6, 120)
+    assert bet["backbone"]["window"] == 10 and bet["backbone"]["num_bins"] == 64 and bet["backbone"]["gamma"] == 2.0
+    assert bet["optim"]["lr"] == 5.5e-5 and bet["optim"]["steps"] == plain["optim"]["steps"]
+    assert diff["backbone"]["num_steps"] == 3 and diff["backbone"]["lamda"] == 10.0
+    for cfg in (default, bet, diff):
+        utils.validate_config(cfg)
+    with pytest.raises(ValueError, match="'backbone.windows' is not a setting of backbone 'bet'"):
+        utils.validate_config(typo)
