@@ -437,7 +437,10 @@ class MemoryBank(nn.Module):
         """Adds memories in place (online experience); the search state is updated before it returns.
 
         Only the added rows are written (and their z-scored copies and norms), so it costs
-        ``O(k D)``, not a rebuild; the normalization ``loc``/``scale`` stays the offline one.
+        ``O(k D)``, not a rebuild; the normalization ``loc``/``scale`` stays the offline one. An approximate
+        index (faiss or torch IVF) is updated in place too: the written rows move to their nearest cells,
+        the cells' centroids stay those built on the earlier memories (faiss HNSW is rebuilt at the next
+        lookup).
         When the bank is full, online memories are evicted by the rule given to
         :meth:`set_capacity`; offline memories never are.
 
@@ -505,6 +508,7 @@ class MemoryBank(nn.Module):
             slots, new_cursor = torch.cat([free, evict]), 0
         obs = observations.detach().to(device=dev, dtype=dtype)
         self._refresh()  # derived state of everything before this add (normally a no-op); the added rows below
+        old_search = self._search_tensors()[1]  # an approximate index of it is updated, not rebuilt (below)
         with torch.no_grad():
             self.observations.index_copy_(0, slots, obs)
             self.actions.index_copy_(0, slots, actions.detach().to(device=dev, dtype=dtype))
@@ -518,6 +522,7 @@ class MemoryBank(nn.Module):
                 0, slots, _sq_norms(normed if self.distance_space == "normalized" else obs)
             )
         self._derived_key = self._state_key()
+        self._search_cache.update(old_search, self._search_tensors()[1], slots)
         return slots
 
     def set_search_backend(self, backend: str = "exact", **options) -> None:

@@ -380,7 +380,51 @@ class SearchIndex:
         idx = self._search(queries, k)
         return _finish(queries, base, idx)
 
+    def update_rows(self, base: torch.Tensor, rows: torch.Tensor) -> bool:
+        """Re-indexes in place after ``rows`` of the indexed points were written (or appended).
+
+        ``base`` is the current ``(M', D)`` base, ``M' >= M``: the indexed one with ``rows`` overwritten
+        and rows ``M .. M'-1`` appended (each appended row must be in ``rows``). Every other row must be
+        unchanged: the caller (:meth:`MemoryBank.add <torchrl_mcnn.memories.bank.MemoryBank.add>`)
+        knows which rows it wrote. The search effort tuned at build time is kept.
+
+        Returns:
+            ``True`` if the index was updated, ``False`` if this index cannot update in place (the
+            caller rebuilds it).
+
+        Raises:
+            ValueError: on a base of another width, fewer rows, rows out of range or appended rows
+                missing from ``rows``.
+        """
+        name = type(self).__name__
+        if self._base is None:
+            return False
+        m_old, d = self._base.shape
+        if not isinstance(base, torch.Tensor) or base.ndim != 2 or base.shape[1] != d or base.shape[0] < m_old:
+            shape = tuple(base.shape) if isinstance(base, torch.Tensor) else type(base).__name__
+            raise ValueError(f"{name}.update_rows: base must be (M', {d}) with M' >= {m_old}, got {shape}.")
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1).cpu()
+        m = base.shape[0]
+        if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= m):
+            raise ValueError(f"{name}.update_rows: rows must lie in [0, {m}), got [{int(rows.min())}, {int(rows.max())}].")
+        if m > m_old:
+            covered = torch.zeros(m - m_old, dtype=torch.bool)
+            new = rows[rows >= m_old] - m_old
+            covered[new] = True
+            if not bool(covered.all()):
+                raise ValueError(f"{name}.update_rows: rows {m_old}..{m - 1} were appended but are not all in `rows`.")
+        if rows.numel() and not torch.isfinite(base[rows.to(base.device)]).all():
+            raise ValueError(f"{name}.update_rows: the written rows contain NaN or inf.")
+        base = base.detach()
+        if not self._update_rows(base, rows):
+            return False
+        self._base = base
+        return True
+
     # -------------------------------------------------------------- subclass hooks
+    def _update_rows(self, base: torch.Tensor, rows: torch.Tensor) -> bool:
+        return False  # no in-place update: the caller rebuilds
+
     def _build(self, base: torch.Tensor) -> None:
         raise NotImplementedError
 
@@ -755,6 +799,17 @@ class FaissIndex(ApproximateIndex):
         self._index = index
         logger.debug("FaissIndex(%s): indexed %d x %d", self.kind, m, d)
 
+    def _update_rows(self, base: torch.Tensor, rows: torch.Tensor) -> bool:
+        if self.kind != "ivf" or rows.numel() == 0:  # HNSW cannot remove points
+            return self.kind == "ivf"
+        import numpy as np
+
+        ids = np.ascontiguousarray(rows.numpy().astype(np.int64))
+        # the IVF lists hold row numbers as ids (``add`` numbered them 0..M-1): replace the written ones
+        self._index.remove_ids(self._faiss.IDSelectorBatch(ids.size, self._faiss.swig_ptr(ids)))
+        self._index.add_with_ids(self._as_numpy(base[rows.to(base.device)]), ids)
+        return True
+
     def _search(self, queries: torch.Tensor, k: int) -> torch.Tensor:
         _, idx = self._index.search(self._as_numpy(queries), k)
         return torch.from_numpy(idx).to(device=queries.device, dtype=torch.long)
@@ -853,6 +908,18 @@ class TorchIVFIndex(ApproximateIndex):
             train_size=self.train_size or 40 * nlist,
             n_iter=self.n_iter,
         )
+
+    def _update_rows(self, base: torch.Tensor, rows: torch.Tensor) -> bool:
+        ivf = self._ivf
+        cpu = base.to("cpu")
+        extra = cpu.shape[0] - ivf.base.shape[0]
+        assign = torch.cat([ivf.assign, ivf.assign.new_zeros(extra)]) if extra else ivf.assign
+        ivf.base = cpu
+        if rows.numel():
+            assign[rows] = ivf._nearest_cell(cpu[rows])  # the centroids stay: only the written rows move
+        ivf.assign = assign
+        ivf._rebuild()
+        return True
 
     def _search(self, queries: torch.Tensor, k: int) -> torch.Tensor:
         idx, _ = self._ivf.search(queries.to("cpu"), k, self._nprobe)
@@ -1038,6 +1105,22 @@ class IndexCache:
         if self._uses_exact(base):
             return exact_nearest(queries, base, base_sq)
         return self.index_for(base, base_sq).search(queries, 1)[0].squeeze(1)
+
+    def update(self, old_base: torch.Tensor, base: torch.Tensor, rows: torch.Tensor) -> bool:
+        """Carries the index of ``old_base`` over to ``base`` after ``rows`` were written (see
+        :meth:`SearchIndex.update_rows`), instead of rebuilding it at the next search.
+
+        Returns ``True`` if an index was updated; ``False`` if none was cached for ``old_base`` or it
+        cannot update in place (it is dropped, so the next search builds a fresh one).
+        """
+        for i, (tensor, _, _, index) in enumerate(self._entries):
+            if tensor is old_base:
+                if index.update_rows(base, rows):
+                    self._entries[i] = (base, _tensor_key(base), _fingerprint(base), index)
+                    return True
+                del self._entries[i]
+                return False
+        return False
 
     def clear(self) -> None:
         """Drops every cached index."""
