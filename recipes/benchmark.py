@@ -5,6 +5,8 @@
     python recipes/benchmark.py --grid early_stop --workers 2   # the variant with early stopping
     python recipes/benchmark.py --quick                          # a small grid for trying things
     python recipes/benchmark.py --report-only                    # rewrite docs/results.md from the cache
+    python recipes/benchmark.py --grid backbones --tasks door-expert --num-episodes 10 --seeds 0 \
+        --diffusion-steps 5000 --bet-steps 600 --bet-trunk small --bet-lr 1e-3 --adroit-episodes 50 --workers 2
 
 Every finished job is appended to a JSONL cache (``benchmarks/results/grid.jsonl`` by default),
 so an interrupted run continues where it stopped and the report is rebuilt from what is there.
@@ -15,6 +17,10 @@ clip with the annealed beta), ``mlp_bc`` (the same MLP, tanh head), ``nn1`` (1-N
 the network part, lambda chosen per training seed on *validation* episode seeds from
 ``INTERP_LAMBDAS``; lambda = 0 is exactly 1-NN and lambda = 1e9 is MLP-BC). Every method of
 a cell is evaluated on the same eval episode seeds, so the comparisons are paired.
+
+The ``backbones`` grid (issue 10) runs the diffusion and BeT methods of the recipe (Diffusion-BC eps and
+x0, TorchRL's DiffusionActor, MCNN+Diffusion, BeT, MCNN+BeT and each backbone's variant) and reports the
+last and the best-on-validation score of each; its rows go to ``benchmarks/results/backbones.jsonl``.
 
 The ``early_stop`` grid trains MLP-BC again on the Adroit cells, scoring it on the validation
 seeds every tenth of training and keeping the best weights (``mlp_bc_es``); the variant built on
