@@ -66,7 +66,9 @@ def row_config(name: str, args) -> dict:
             cfg[key].update(value)
         else:
             cfg[key] = value
-    cfg["run_dir"] = str(Path(args.run_root) / f"{args.task}-n{args.num_episodes}" / f"{name}-seed{args.seed}")
+    tag = f"{args.task}-n{args.num_episodes}-s{args.num_steps}-off{args.offline_steps}-f{args.frames}-utd{args.utd:g}"
+    tag += f"-e{args.eval_interval}x{args.eval_episodes}"  # one folder per budget: a checkpoint resumes its own row
+    cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
 
 
@@ -124,7 +126,8 @@ def summarize_row(record: dict) -> dict:
 
 
 def report(args) -> str:
-    records = read_cache(Path(args.cache))
+    b = budget(args)  # the rows of this budget only
+    records = [r for r in read_cache(Path(args.cache)) if r["budget"] == b]
     lines = ["| row | actor | loss | offline (step 0) | dip (first 20%) | last eval | final | steps to 80 | "
              "final success | minutes |", "|---|---|---|---|---|---|---|---|---|---|"]
     for rec in records:
@@ -145,7 +148,6 @@ def report(args) -> str:
         for rec in records:
             curve = sorted(rec["curve"], key=lambda r: r["frames"])
             ax.plot([r["frames"] for r in curve], [r["normalized_mean"] for r in curve], marker="o", label=rec["row"])
-        b = records[0]["budget"]
         ax.set_xlabel("online env steps")
         ax.set_ylabel(f"normalized score ({b['eval_episodes']} fixed episodes)")
         ax.set_title(f"{b['task']}, {b['num_episodes']} demos, seed {b['seed']}")

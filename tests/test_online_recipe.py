@@ -71,8 +71,11 @@ def _weights(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items() if isinstance(v, torch.Tensor)}
 
 
-@pytest.mark.parametrize(("actor", "loss", "grow"), [("mcnn", "td3bc", True), ("mcnn", "iql", False),
-                                                  ("mlp_tanh", "sac", False)])
+@pytest.mark.parametrize(("actor", "loss", "grow"), [
+    ("mcnn", "td3bc", True),
+    pytest.param("mcnn", "iql", False, marks=pytest.mark.slow),  # three runs each: ~100-200 s on the loaded machine
+    pytest.param("mlp_tanh", "sac", False, marks=pytest.mark.slow),
+])
 def test_resume_in_the_online_phase_matches_an_uninterrupted_run(datasets_path, tmp_path, actor, loss, grow):
     over = dict(actor=actor, loss=loss, online={"frames": 600}, eval={"interval": 0}, logger={"backend": ""},
                 growth={"enabled": grow, "capacity": 1000, "require_success": False})

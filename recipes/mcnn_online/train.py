@@ -87,17 +87,25 @@ def run(cfg, *, stop_after_batches: int | None = None) -> dict:
         counters, history = utils.fine_tune(cfg, ds, agent, rb, run_dir=run_dir, eval_fn=eval_fn, log_fn=log_fn,
                                             stop_after_batches=stop_after_batches)
 
-        # 5. final evaluation on the shared episode seeds
-        result, diag = utils.offline.run_eval(agent.actor, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"],
-                                              env=eval_env)
+        # 5. final evaluation on the shared episode seeds (the last periodic one when it was the same evaluation:
+        # the policy is deterministic, the seeds and the weights are the same)
+        last = history[-1] if history else None
+        if last is not None and last["frames"] == counters["frames"] and last["episodes"] == cfg["eval"][
+            "final_episodes"
+        ] and last["seeds"][0] == cfg["eval"]["seed"]:
+            summary = {k: v for k, v in last.items() if k not in ("frames", "grad_steps", "wall_seconds")}
+        else:
+            result, diag = utils.offline.run_eval(agent.actor, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"],
+                                                  env=eval_env)
+            summary = {**utils.offline.summarize(result), **diag}
     finally:
         eval_env.close()
-    final = {**utils.offline.summarize(result), **diag, "counters": counters, "history": history}
+    final = {**summary, "counters": counters, "history": history}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
         logger.log_scalar("final/normalized_mean", final["normalized_mean"], step=counters["frames"])
     log.info("final: %s %s+%s normalized %.1f success %.2f (%d episodes) -> %s", cfg["task"], cfg["actor"],
-             cfg["loss"], final["normalized_mean"], final["success_rate"], result.episodes, run_dir)
+             cfg["loss"], final["normalized_mean"], final["success_rate"], final["episodes"], run_dir)
     return final
 
 

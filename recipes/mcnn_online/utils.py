@@ -123,6 +123,7 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     chk(cfg, "eval.episodes", minimum=1)
     chk(cfg, "eval.final_episodes", minimum=1)
     chk(cfg, "checkpoint.interval", minimum=0, what=" (env steps between checkpoints; 0: end and interrupt only)")
+    chk(cfg, "checkpoint.offline_interval", minimum=0, optional=True, what=" (offline gradient steps between checkpoints)")
     _check_number(cfg, "online.utd", low=0.0, low_open=True, example="online.utd=1")
     _check_number(cfg, "online.offline_fraction", low=0.0, high=1.0, example="online.offline_fraction=0.5")
     _check_number(cfg, "online.exploration_sigma", low=0.0, example="online.exploration_sigma=0.1")
