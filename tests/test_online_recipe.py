@@ -50,8 +50,9 @@ def _cfg(tmp_path, name="run", **over):
     return cfg
 
 
-COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mcnn", "iql"),
-          ("mcnn", "sac")]
+# the probabilistic MCNN actor's runs took 60-100 s on the loaded 2-core machine (its losses: tests/test_online.py)
+COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"),
+          pytest.param("mcnn", "iql", marks=pytest.mark.slow), pytest.param("mcnn", "sac", marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize(("actor", "loss"), COMBOS)
@@ -103,6 +104,7 @@ def test_resume_in_the_online_phase_matches_an_uninterrupted_run(datasets_path, 
         assert int(filled[0]) == int(offline_n) + 600
 
 
+@pytest.mark.slow  # 67 s on the loaded machine
 def test_resume_in_the_offline_phase(datasets_path, tmp_path):
     over = dict(online={"frames": 200}, eval={"interval": 0}, logger={"backend": ""})
     train.run(_cfg(tmp_path, "a", **over))
