@@ -930,9 +930,15 @@ def main(argv=None) -> None:
                     rows.append(r)
                     log.info("%s %s seed %s: %.1f (%.0fs)", " ".join(_cell_name(r["cell"])), r["method"], r["seed"],
                              r["normalized_mean"], r["seconds"])
-    others = [main_cache, args.backbones_cache]
+    # the main cache, the backbones cache and its siblings backbones_*.jsonl (a second runner's, e.g. one per backbone)
+    others = [main_cache, args.backbones_cache, *sorted(args.backbones_cache.parent.glob("backbones_*.jsonl"))]
+    seen = {r["key"] for r in rows}
     for path in dict.fromkeys(p for p in others if p != args.cache and p.exists()):
-        rows += [json.loads(line) for line in path.read_text().splitlines()]
+        for line in path.read_text().splitlines():
+            r = json.loads(line)
+            if r["key"] not in seen:  # a job run by two runners counts once
+                seen.add(r["key"])
+                rows.append(r)
     write_report(rows, args.out, command, args)
 
 
