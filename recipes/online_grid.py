@@ -113,12 +113,14 @@ def run_grid(args) -> None:
 
 
 def summarize_row(record: dict) -> dict:
-    """Offline score (online step 0), the dip (lowest score in the first 20% of online steps), the last
-    evaluation's score, and the first online step at >= 80 normalized (None when never reached)."""
+    """Offline score (online step 0), the dip (the lowest score at the online evaluations within the first 20% of
+    the online steps, or the first evaluation interval when that is longer), the last evaluation's score, and
+    the first online step at >= 80 normalized (None when never reached)."""
     curve = sorted(record["curve"], key=lambda r: r["frames"])
     frames = record["budget"]["frames"]
+    window = max(0.2 * frames, record["budget"]["eval_interval"])
     start = next((r["normalized_mean"] for r in curve if r["frames"] == 0), math.nan)
-    early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= 0.2 * frames]
+    early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= window]
     reach = next((r["frames"] for r in curve if r["normalized_mean"] >= 80), None)
     return {"row": record["row"], "offline": start, "dip": min(early) if early else math.nan,
             "last_eval": curve[-1]["normalized_mean"], "final": record["final_normalized"], "steps_to_80": reach,
@@ -128,13 +130,13 @@ def summarize_row(record: dict) -> dict:
 def report(args) -> str:
     b = budget(args)  # the rows of this budget only
     records = [r for r in read_cache(Path(args.cache)) if r["budget"] == b]
-    lines = ["| row | actor | loss | offline (step 0) | dip (first 20%) | last eval | final | steps to 80 | "
-             "final success | minutes |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| row | actor | loss | offline (step 0) | dip (early) | final | steps to 80 | final success | minutes |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for rec in records:
         s = summarize_row(rec)
         lines.append(
             f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
-            f"{s['last_eval']:.1f} | {s['final']:.1f} | {s['steps_to_80'] if s['steps_to_80'] is not None else 'not reached'} | "
+            f"{s['final']:.1f} | {s['steps_to_80'] if s['steps_to_80'] is not None else 'not reached'} | "
             f"{s['success_final']:.2f} | {s['wall_minutes']:.1f} |"
         )
     table = "\n".join(lines)
