@@ -41,7 +41,13 @@ def _cfg(tmp_path, method: str, **over) -> dict:
     return cfg
 
 
-@pytest.mark.parametrize("method", utils.BACKBONE_METHODS)
+# two in the default suite (the diffusion blend; BeT's windows, window env and variant selection), every method with
+# -m slow: each run is 10-20 s on an idle 2-core machine and 50-90 s on a loaded one
+FAST = ("mcnn_diffusion", "bet_interp")
+
+
+@pytest.mark.parametrize("method", [m if m in FAST else pytest.param(m, marks=pytest.mark.slow)
+                                    for m in utils.BACKBONE_METHODS])
 def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
     final = train.run(_cfg(tmp_path, method))
     saved = json.loads((tmp_path / method / "final.json").read_text())
