@@ -1150,7 +1150,8 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
              "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input `isotropic` (memories "
-             "searched z-scored), trained on the CPU with 1 torch thread while another grid used the second core.", "",
+             "searched z-scored), trained and evaluated on the CPU with 1 torch thread per job, `nice -n 5`, on the shared 2-core "
+             "machine while other jobs ran (load average 7-10), so wall times are several times an idle machine's.", "",
              f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "
              f"as the other grids; the MLP rows below are cut to the same first episodes, so every row is paired). "
              f"Validation: {sorted({r.get('val_episodes') for r in bb if r.get('val_episodes')})} episodes from "
@@ -1164,8 +1165,8 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
              + ". Official: diffusion " + BB_OFFICIAL["diffusion"] + "; BeT " + BB_OFFICIAL["bet"]
              + ". These budgets are a small fraction of the official ones, so the backbone rows are far from converged; "
                "the trunk 4x4x72 is the small CPU trunk (Chi et al.'s BeT baseline), not the official 6x6x120.",
-             "- Measured training-step times (ms per batch-256 step, in these runs, validation excluded; the machine "
-             "was loaded): " + ", ".join(
+             "- Measured training-step times (wall ms per batch-256 step in these runs, validation excluded, on the "
+             "loaded machine): " + ", ".join(
                  f"{BB_LABEL[m]} {_fmt(_mean(by_m, 'step_ms'), 0)}" for m in BACKBONE_GRID_METHODS
                  if (by_m := [r for r in bb if r['method'] == m and r.get('step_ms')])) + ".",
              *_step_times(),
