@@ -63,7 +63,10 @@ def collect_pairs(
         if offline is not None and hasattr(data, "online_buffer"):  # torchrl's OfflineToOnlineReplayBuffer
             data = offline
         storage = getattr(data, "storage", None)
-        if not isinstance(data, ReplayBuffer) and (storage is None or not hasattr(data, "__len__")):
+        # a torch.Tensor has a `storage()` method and a length: only an indexable storage counts
+        if not isinstance(data, ReplayBuffer) and (
+            isinstance(data, torch.Tensor) or not hasattr(storage, "__getitem__") or not hasattr(data, "__len__")
+        ):
             raise TypeError(
                 f"Expected a TensorDict or a ReplayBuffer (torchrl's, an OfflineToOnlineReplayBuffer, or any object with a storage and a length), got {name}."
             )
