@@ -12,8 +12,9 @@ shared).
 * **growth**: adding 1,000 transitions to a 100k-memory bank with :meth:`MemoryBank.add`, search
   state included (exact backend: the z-scored rows and norms are written, the next lookup needs
   nothing else), against rebuilding the bank with ``set_memories`` (the only way before). The
-  approximate backends rebuild their index at the next lookup (``IndexCache``); that time is
-  reported too. Target: <= 50 ms.
+  approximate backends (faiss IVF, torch IVF) update their index inside ``add``
+  (``SearchIndex.update_rows``: the written rows move to their nearest cells), so the next lookup
+  costs what a cached one does; both are reported. Target: add, index included, <= 50 ms.
 
 Usage::
 
@@ -194,7 +195,7 @@ def bench_growth(m: int = 100_000, add: int = 1_000, dim: int = 39, act_dim: int
         f"rebuild with set_memories {t_rebuild * 1e3:.1f} ms ({t_rebuild / t_add:.1f}x) | B=256 lookup after "
         f"{t_lookup_after * 1e3:.2f} ms"
     )
-    # approximate backends: add, then the first lookup rebuilds the index through IndexCache
+    # approximate backends: add updates the index in place (SearchIndex.update_rows), the next lookup reuses it
     from torchrl_mcnn.memories.search import faiss_available
 
     for backend in ("ivf", "faiss"):
@@ -204,22 +205,27 @@ def bench_growth(m: int = 100_000, add: int = 1_000, dim: int = 39, act_dim: int
         approx.set_search_backend(backend, nprobe=8)
         approx.set_capacity(m + 10 * add)
         approx.lookup(queries)  # build once
+        index = approx._search_cache._entries[0][3]
         t_hit = best_time(lambda: approx.lookup(queries), repeat=5, warmup=1)  # noqa: B023
-        t0 = time.perf_counter()
-        approx.add(*new[0])
-        t_add_a = time.perf_counter() - t0
+        adds = []
+        for obs_new, act_new in new[:5]:
+            t0 = time.perf_counter()
+            approx.add(obs_new, act_new)
+            adds.append(time.perf_counter() - t0)
+        t_add_a = min(adds)
         t0 = time.perf_counter()
         approx.lookup(queries)
         t_first = time.perf_counter() - t0
+        kept = approx._search_cache._entries[0][3] is index
         out[backend] = {
             "add_ms": t_add_a * 1e3, "first_lookup_after_add_ms": t_first * 1e3,
-            "cached_lookup_ms": t_hit * 1e3, "add_plus_index_ms": (t_add_a + t_first) * 1e3,
-            "target_le_50ms": (t_add_a + t_first) * 1e3 <= 50.0,
+            "cached_lookup_ms": t_hit * 1e3, "index_kept": kept,
+            "target_le_50ms": t_add_a * 1e3 <= 50.0,
         }
         print(
-            f"{backend:>6}: add {t_add_a * 1e3:.2f} ms + first lookup (index rebuilt) {t_first * 1e3:.0f} ms = "
-            f"{(t_add_a + t_first) * 1e3:.0f} ms (target <= 50 ms: "
-            f"{'MET' if (t_add_a + t_first) * 1e3 <= 50 else 'NOT MET'}); cached lookup {t_hit * 1e3:.2f} ms"
+            f"{backend:>6}: add with the index updated in place {t_add_a * 1e3:.1f} ms (target <= 50 ms: "
+            f"{'MET' if t_add_a * 1e3 <= 50 else 'NOT MET'}); lookup after add {t_first * 1e3:.1f} ms vs cached "
+            f"{t_hit * 1e3:.1f} ms; index kept (no rebuild): {kept}"
         )
     return out
 
