@@ -1138,9 +1138,12 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
     _, main_by = _group(main)
     planned = [json.dumps(c, sort_keys=True) for c in _backbone_cells()]
     have = {(c, m): len(by.get((c, m), [])) for c in planned for m in BACKBONE_GRID_METHODS}
+    not_run = [" ".join(_cell_name(json.loads(c))) for c in planned if not any(have[(c, m)] for m in BACKBONE_GRID_METHODS)]
     missing = [f"{' '.join(_cell_name(json.loads(c)))}: " + ", ".join(
         f"{m} ({have[(c, m)]}/3 seeds)" for m in BACKBONE_GRID_METHODS if have[(c, m)] < 3) for c in planned
-        if any(have[(c, m)] < 3 for m in BACKBONE_GRID_METHODS)]
+        if any(have[(c, m)] < 3 for m in BACKBONE_GRID_METHODS) and " ".join(_cell_name(json.loads(c))) not in not_run]
+    if not_run:
+        missing.append(f"not run at all: {', '.join(not_run)}")
     steps = {}
     for r in bb:
         if r["method"] != "nn1":
@@ -1158,7 +1161,8 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
              f"{VAL_SEED} per snapshot and per lambda candidate.",
              "- **Last** = the weights after the last step; **best** = the snapshot with the best validation score "
              "(CORL's last and best). For the variants, lambda is chosen on the validation seeds from "
-             f"{INTERP_LAMBDAS} (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the last / the best network.",
+             f"[{', '.join(f'{x:g}' for x in INTERP_LAMBDAS)}] (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the "
+             "last / the best network.",
              "- Step budgets used (steps, lr, trunk): "
              + "; ".join(f"{k}: " + ", ".join(f"{s} steps lr {lr:g}" + (f" trunk {tr}" if tr else "")
                                               for s, lr, tr in sorted(v)) for k, v in steps.items())
@@ -1222,10 +1226,13 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
                 diffs = [ra[s]["normalized_mean"] - rb[s]["normalized_mean"] for s in seeds]
                 d, se = _paired([ra[s] for s in seeds], [rb[s] for s in seeds])
                 ok = all(x >= -TOL for x in diffs)
+                low = all(max(ra[s]["normalized_mean"], rb[s]["normalized_mean"]) < 5.0 for s in seeds)
                 lines.append(f"- {cname}, {which}: {BB_LABEL[a]} - {BB_LABEL[bname]} per seed "
-                             f"{', '.join(f'seed {s}: {x:+.1f}' for s, x in zip(seeds, diffs, strict=True))} "
-                             f"(paired over episodes {_fmt(d)} ± {_fmt(se)}): **{'met' if ok else 'not met'}** "
-                             f"on {len(seeds)} seed(s).")
+                             f"{', '.join(f'seed {s}: {x:+.2f}' for s, x in zip(seeds, diffs, strict=True))} "
+                             f"(paired over episodes {_fmt(d, 2)} ± {_fmt(se, 2)}): **{'met' if ok else 'not met'}** "
+                             f"on {len(seeds)} seed(s)"
+                             + (" (both score below 5: neither policy has learned the task at this budget, so this "
+                                "says nothing about the memories)." if low else "."))
         for v, parents in (("diffusion_interp", ("nn1", "diffusion_bc", "diffusion_bc_x0")), ("bet_interp", ("nn1", "bet"))):
             have_p = [p for p in parents if (c, p) in stats]
             if (c, v) not in stats or not have_p:
