@@ -22,6 +22,7 @@ MODULES = [
     "torchrl_mcnn.modules.mlp",
     "torchrl_mcnn.modules.mcnn",
     "torchrl_mcnn.envs.transforms",
+    "torchrl_mcnn.objectives.common",
     "torchrl_mcnn.objectives.mcnn",
     "torchrl_mcnn.modules.nonparametric",
     "torchrl_mcnn.modules.probabilistic",

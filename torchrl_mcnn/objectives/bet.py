@@ -36,11 +36,11 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch.nn import functional as F
-from torchrl.objectives.common import LossModule
 
 from torchrl_mcnn.functional import beta_schedule, check_real, clip_beta
 from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
 from torchrl_mcnn.modules.mcnn import MemoryLookup
+from torchrl_mcnn.objectives.common import ImitationLoss
 
 __all__ = ["BeTLoss", "MCNNBeTLoss", "focal_loss"]
 
@@ -64,7 +64,7 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0) -
     return -((1.0 - logp.exp()) ** gamma) * logp
 
 
-class BeTLoss(LossModule):
+class BeTLoss(ImitationLoss):
     """The BeT loss: focal cross-entropy on the true bin plus ``offset_weight`` x MSE of its offset.
 
     Args:
@@ -125,25 +125,8 @@ class BeTLoss(LossModule):
         self.offset_weight = check_real("offset_weight", offset_weight, low=0.0)
         self.reduction = reduction
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = [self.tensor_keys.action, self.actor_network.network.window_key]
-            if self.tensor_keys.pad_mask is not None:
-                keys.append(self.tensor_keys.pad_mask)
-            self._in_keys = list(dict.fromkeys(keys))
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
+    def _input_keys(self) -> list:
+        return [self.tensor_keys.action, self.actor_network.network.window_key]
 
     # ------------------------------------------------------------------ the pieces
     def _expert(self, tensordict: TensorDictBase, window: torch.Tensor) -> torch.Tensor:

@@ -30,16 +30,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives.common import LossModule
 
 from torchrl_mcnn.functional import beta_schedule as official_beta_schedule
 from torchrl_mcnn.functional import squash
 from torchrl_mcnn.modules.diffusion import DIFFUSION_OBS_KEY, DiffusionPolicyActor, MCNNDiffusionActor
+from torchrl_mcnn.objectives.common import ImitationLoss
 
 __all__ = ["DiffusionBCLoss", "MCNNDiffusionLoss"]
 
 
-class _DiffusionLossBase(LossModule):
+class _DiffusionLossBase(ImitationLoss):
     """What both diffusion losses share: keys, reduction, masks, the forward-process sample."""
 
     @dataclass
@@ -74,25 +74,8 @@ class _DiffusionLossBase(LossModule):
         self.actor_network = actor_network
         self.reduction = reduction
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = [self.tensor_keys.observation, self.tensor_keys.action]
-            if self.tensor_keys.pad_mask is not None:
-                keys.append(self.tensor_keys.pad_mask)
-            self._in_keys = keys
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
+    def _input_keys(self) -> list:
+        return [self.tensor_keys.observation, self.tensor_keys.action]
 
     def _inputs(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
         name = type(self).__name__

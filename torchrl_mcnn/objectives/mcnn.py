@@ -22,16 +22,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives.common import LossModule
 
 from torchrl_mcnn.functional import beta_schedule, squash
 from torchrl_mcnn.memories.bank import load_or_restore
 from torchrl_mcnn.modules.mcnn import MCNNActor
+from torchrl_mcnn.objectives.common import ImitationLoss
 
 __all__ = ["MCNNLoss"]
 
 
-class MCNNLoss(LossModule):
+class MCNNLoss(ImitationLoss):
     """Behaviour-cloning MSE on the MCNN action, in normalized action units.
 
     It is torchrl's ``BCLoss`` with what MCNN needs on top:
@@ -131,25 +131,8 @@ class MCNNLoss(LossModule):
         # the step of the beta schedule, saved in the state_dict so a resumed run continues it
         self.register_buffer("step", torch.zeros((), dtype=torch.long))
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = [self.tensor_keys.action, *self.actor_network.in_keys]
-            if self.tensor_keys.pad_mask is not None:
-                keys.append(self.tensor_keys.pad_mask)
-            self._in_keys = list(dict.fromkeys(keys))
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
+    def _input_keys(self) -> list:
+        return [self.tensor_keys.action, *self.actor_network.in_keys]
 
     def current_beta(self) -> float:
         """The beta the next training forward will use."""
@@ -192,7 +175,7 @@ class MCNNLoss(LossModule):
                 # size the actor's bank to the saved one (validating it), then point our copy at it
                 self.actor_network.memory_bank.load_state_dict(bank_state, strict=False)
                 self._follow_actor_memories()
-            out = LossModule.load_state_dict(self, sd, strict=strict, assign=assign)
+            out = ImitationLoss.load_state_dict(self, sd, strict=strict, assign=assign)
             self.actor_network._check_memory_actions()
             return out
 
