@@ -462,6 +462,8 @@ def _group(rows: list[dict]) -> tuple[list[str], dict]:
 
 
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
+    bb = [r for r in rows if r["grid"] == "backbones"]  # reported in their own section only
+    rows = [r for r in rows if r["grid"] != "backbones"]
     main = [r for r in rows if r["grid"] == "main"]
     lines = ["# Results", "",
              "Every figure here was produced by the benchmark runner on this project's 2-core CPU machine and",
@@ -550,7 +552,6 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")
-    bb = [r for r in rows if r["grid"] == "backbones"]
     if bb:
         lines += _backbones_section(bb, main)
     out.parent.mkdir(parents=True, exist_ok=True)
