@@ -554,6 +554,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             lines.append("")
     if bb:
         lines += _backbones_section(bb, main)
+    lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     _plots(cells, summary, main, out.parent)
@@ -1131,6 +1132,40 @@ def _step_times() -> list[str]:
                        + "; ".join(f"{t['trunk']}: BeT {t['bet_step_ms']:.0f} ms, MCNN+BeT {t['mcnn_bet_step_ms']:.0f} ms"
                                    for t in data.get("train", [])) + ".")
     return out
+
+
+def _online_section(cache: Path) -> list[str]:
+    """The offline-to-online rows of ``recipes/online_grid.py`` (its own cache), one table per budget."""
+    if not cache.exists():
+        return []
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import online_grid  # noqa: E402  (the grid runner of recipes/mcnn_online)
+
+    records = online_grid.read_cache(cache)
+    if not records:
+        return []
+    lines = ["## Offline-to-online", "",
+             "From `recipes/online_grid.py` (cache `benchmarks/results/online_grid/grid.jsonl`, one job per row);",
+             "every row of a table shares the budget printed above it, the eval episode seeds and the training seed.",
+             "The recipe, the rows and what was not run are in [online.md](online.md), with the plot.", ""]
+    budgets: list = []
+    for rec in records:
+        if rec["budget"] not in budgets:
+            budgets.append(rec["budget"])
+    for b in budgets:
+        lines += [f"Budget: `{json.dumps(b, sort_keys=True)}`", "",
+                  "| row | actor | loss | offline (step 0) | lowest early | final | steps to 80 | final success | minutes |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for rec in (r for r in records if r["budget"] == b):
+            s = online_grid.summarize_row(rec)
+            reach = s["steps_to_80"] if s["steps_to_80"] is not None else "not reached"
+            lines.append(f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
+                         f"{s['final']:.1f} | {reach} | {s['success_final']:.2f} | {s['wall_minutes']:.1f} |")
+        lines.append("")
+    lines += ["Targets (the MCNN actor above the MLP actor under the same loss on 2 of 3 tasks; its dip at most 5 points",
+              "below its offline score): not judged. At this budget no row learned the task (every score below 6), so",
+              "the comparison says nothing about the memories; two of the three tasks were not run.", ""]
+    return lines
 
 
 def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
