@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import torch
+from tensordict import TensorDictBase
 from torchrl.objectives.common import LossModule
 
 __all__ = ["ImitationLoss"]
@@ -39,3 +41,17 @@ class ImitationLoss(LossModule):
     def set_keys(self, **kwargs) -> None:
         super().set_keys(**kwargs)
         self._in_keys = None
+
+    def _pad_valid(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``~pad_mask`` (the elements that are not padding), as torchrl's ``BCLoss`` reads it; ``None`` without one."""
+        if self.tensor_keys.pad_mask is None:
+            return None
+        pad = tensordict.get(self.tensor_keys.pad_mask, None)
+        if pad is None:
+            return None
+        if pad.dtype != torch.bool:
+            raise TypeError(
+                f"{type(self).__name__}: pad_mask {self.tensor_keys.pad_mask!r} must be boolean (True = padded), "
+                f"got {pad.dtype}."
+            )
+        return ~pad

@@ -97,19 +97,6 @@ class _DiffusionLossBase(ImitationLoss):
             )
         return td, expert
 
-    def _pad_valid(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        if self.tensor_keys.pad_mask is None:
-            return None
-        pad = tensordict.get(self.tensor_keys.pad_mask, None)
-        if pad is None:
-            return None
-        if pad.dtype != torch.bool:
-            raise TypeError(
-                f"{type(self).__name__}: pad_mask {self.tensor_keys.pad_mask!r} must be boolean (True = padded), "
-                f"got {pad.dtype}."
-            )
-        return ~pad
-
     def _check_expert(self, expert: torch.Tensor, valid: torch.Tensor | None, loss: torch.Tensor) -> None:
         bad = ~torch.isfinite(expert)
         if valid is not None:

@@ -181,22 +181,9 @@ class MCNNLoss(ImitationLoss):
 
         return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
 
-    def _pad_valid(self, tensordict: TensorDictBase, loss: torch.Tensor) -> torch.Tensor | None:
-        """``~pad_mask`` (the elements that are not padding), as torchrl's ``BCLoss`` reads it."""
-        if self.tensor_keys.pad_mask is None:
-            return None
-        pad = tensordict.get(self.tensor_keys.pad_mask, None)
-        if pad is None:
-            return None
-        if pad.dtype != torch.bool:
-            raise TypeError(
-                f"MCNNLoss: pad_mask {self.tensor_keys.pad_mask!r} must be boolean (True = padded), got {pad.dtype}."
-            )
-        return ~pad
-
     def _valid_mask(self, tensordict: TensorDictBase, loss: torch.Tensor) -> torch.Tensor | None:
         """The elements that count: not padded, and valid under TorchRL's automatic masks (as ``_reduce_loss``)."""
-        pad_valid = self._pad_valid(tensordict, loss)
+        pad_valid = self._pad_valid(tensordict)
         mask = None if pad_valid is None else self._expand_loss_mask(pad_valid, loss)
         for key in self._loss_mask_keys():
             auto = tensordict.get(key, None)
@@ -245,7 +232,7 @@ class MCNNLoss(ImitationLoss):
                 "clean the dataset, or mark those rows with pad_mask."
             )
         # TorchRL's reduction: pad_mask as BCLoss passes it, the automatic masks read from the batch
-        loss = self._reduce_loss(loss, tensordict=out, mask=self._pad_valid(out, loss))
+        loss = self._reduce_loss(loss, tensordict=out, mask=self._pad_valid(out))
         weight = out.get(self.tensor_keys.memory_weight).detach()
         distance = out.get(self.tensor_keys.memory_distance).detach()
         if training:
