@@ -689,25 +689,12 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict],
-                    config: Mapping[str, Any] | None = None) -> None:
-    """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG, config.
+def write_checkpoint_file(path: Path, state: Mapping[str, Any]) -> None:
+    """Writes ``state`` next to ``path``, flushes it to disk and renames it over ``path`` (atomic on POSIX).
 
-    Every value is a tensor or a plain container, so :func:`read_checkpoint` loads it with
-    ``torch.load(weights_only=True)``. The file is written next to ``path``, flushed to disk and
-    renamed over it: a crash or a signal leaves the previous checkpoint or the new one, never half of one.
+    A crash or a signal leaves the previous file or the new one, never half of one.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "step": int(step),
-        "policy": policy.state_dict(),
-        "loss": loss.state_dict() if loss is not None else None,
-        "optim": optim.state_dict() if optim is not None else None,
-        "rng": GlobalRNGState().state_dict(),
-        "history": _plain(history),
-        "config": _plain(config) if config is not None else None,
-    }
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -726,12 +713,37 @@ def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list
             os.close(fd)
 
 
-def read_checkpoint(path: Path) -> dict[str, Any]:
+def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict],
+                    config: Mapping[str, Any] | None = None) -> None:
+    """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG, config.
+
+    Every value is a tensor or a plain container, so :func:`read_checkpoint` loads it with
+    ``torch.load(weights_only=True)``. The file is written next to ``path``, flushed to disk and
+    renamed over it (:func:`write_checkpoint_file`): a crash or a signal leaves the previous checkpoint or the
+    new one, never half of one.
+    """
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "step": int(step),
+        "policy": policy.state_dict(),
+        "loss": loss.state_dict() if loss is not None else None,
+        "optim": optim.state_dict() if optim is not None else None,
+        "rng": GlobalRNGState().state_dict(),
+        "history": _plain(history),
+        "config": _plain(config) if config is not None else None,
+    }
+    write_checkpoint_file(path, state)
+
+
+def read_checkpoint(path: Path, *, keys: tuple[str, ...] = _CHECKPOINT_KEYS, fmt: int = CHECKPOINT_FORMAT,
+                    what: str = "this recipe") -> dict[str, Any]:
     """Loads a checkpoint with ``torch.load(weights_only=True)``: tensors and plain containers only, no code runs.
+
+    ``keys``/``fmt``/``what`` describe the checkpoint expected (the online recipe passes its own).
 
     Raises:
         RuntimeError: the file holds other objects (tampered, or written before weights-only checkpoints),
-            is damaged, or is not a checkpoint of this recipe; the message says how to start over.
+            is damaged, or is not a checkpoint of ``what``; the message says how to start over.
     """
     start_over = "Delete it, or pass checkpoint.resume=false (start over in this folder) or a new run_dir=..."
     try:
@@ -755,13 +767,11 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         raise RuntimeError(
             f"Checkpoint {str(path)!r} is damaged or not a torch file ({type(err).__name__}: {err}). {start_over}"
         ) from None
-    if not isinstance(state, dict) or any(k not in state for k in _CHECKPOINT_KEYS) or (
-        state["format"] != CHECKPOINT_FORMAT
-    ):
+    if not isinstance(state, dict) or any(k not in state for k in keys) or state["format"] != fmt:
         have = sorted(state) if isinstance(state, dict) else type(state).__name__
         raise RuntimeError(
-            f"{str(path)!r} is not a checkpoint of this recipe (format {CHECKPOINT_FORMAT} with keys "
-            f"{list(_CHECKPOINT_KEYS)}; it has {have}). {start_over}"
+            f"{str(path)!r} is not a checkpoint of {what} (format {fmt} with keys {list(keys)}; it has {have}). "
+            f"{start_over}"
         )
     return state
 

@@ -525,37 +525,12 @@ def save_checkpoint(path: Path, *, phase: str, counters: Mapping[str, int], agen
         "online": _online_state(rb),
         "config": offline._plain(config),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    offline.write_checkpoint_file(path, state)
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """Loads a checkpoint with ``torch.load(weights_only=True)``.
-
-    Raises:
-        RuntimeError: the file is damaged, holds other objects, or is not a checkpoint of this recipe.
-    """
-    start_over = "Delete it, or pass checkpoint.resume=false or a new run_dir=..."
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # unpickling refused, truncated file, garbage
-        raise RuntimeError(f"Cannot load checkpoint {str(path)!r} weights-only ({type(err).__name__}: "
-                           f"{str(err).splitlines()[0] if str(err) else ''}). {start_over}") from None
-    if not isinstance(state, dict) or any(k not in state for k in _CHECKPOINT_KEYS) or (
-        state["format"] != CHECKPOINT_FORMAT
-    ):
-        raise RuntimeError(f"{str(path)!r} is not a checkpoint of the online recipe (format {CHECKPOINT_FORMAT}, keys "
-                           f"{list(_CHECKPOINT_KEYS)}). {start_over}")
-    return state
+    """Loads a checkpoint of this recipe weights-only (see the offline recipe's ``read_checkpoint``)."""
+    return offline.read_checkpoint(path, keys=_CHECKPOINT_KEYS, fmt=CHECKPOINT_FORMAT, what="the online recipe")
 
 
 def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer) -> tuple[str, dict, list]:
