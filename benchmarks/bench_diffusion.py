@@ -37,7 +37,7 @@ from torchrl_mcnn.modules.diffusion import (  # noqa: E402
     MCNNDiffusionActor,
     make_torchrl_diffusion_actor,
 )
-from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss  # noqa: E402
+from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -74,8 +74,8 @@ def main(argv=None) -> dict:
     trl, trl_loss = make_torchrl_diffusion_actor(d, spec)
     trl, trl_loss = trl.to(device), trl_loss.to(device)
     losses = {
-        "diffusion_bc_eps": DiffusionBCLoss(eps),
-        "diffusion_bc_x0": DiffusionBCLoss(x0),
+        "diffusion_bc_eps": DiffusionPolicyLoss(eps),
+        "diffusion_bc_x0": DiffusionPolicyLoss(x0),
         "mcnn_diffusion_lookup": MCNNDiffusionLoss(mcnn),
         "mcnn_diffusion_buffer_keys": MCNNDiffusionLoss(mcnn, reuse_memory_keys=True),
         "torchrl_diffusion": trl_loss,

@@ -30,7 +30,7 @@ from torchrl_mcnn.modules.diffusion import (
     vp_beta_schedule,
 )
 from torchrl_mcnn.modules.mcnn import MCNNActor, knn_memory_term
-from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss
+from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss
 
 SPEC = Bounded(-1.0, 1.0, shape=(2,))
 
@@ -314,7 +314,7 @@ def _batch(obs, act):
 def test_diffusion_bc_loss_value(prediction):
     obs, act = _data()
     actor = DiffusionPolicyActor.from_data(obs, SPEC, input_norm="zscore", prediction=prediction)
-    loss = DiffusionBCLoss(actor)
+    loss = DiffusionPolicyLoss(actor)
     torch.manual_seed(5)
     out = loss(_batch(obs, act))
     torch.manual_seed(5)
@@ -328,7 +328,7 @@ def test_diffusion_bc_loss_value(prediction):
     torch.testing.assert_close(out["loss_diffusion"], expected)
     out["loss_diffusion"].backward()
     assert actor.denoiser.final_layer.weight.grad is not None
-    assert DiffusionBCLoss(actor, reduction="none")(_batch(obs, act))["loss_diffusion"].shape == act.shape
+    assert DiffusionPolicyLoss(actor, reduction="none")(_batch(obs, act))["loss_diffusion"].shape == act.shape
 
 
 def test_mcnn_diffusion_loss_zero_at_memories_and_masks():
@@ -459,7 +459,7 @@ def test_wrong_observation_shape_is_an_error():
 def test_loss_input_errors():
     obs, act = _data()
     actor = DiffusionPolicyActor.from_data(obs, SPEC)
-    loss = DiffusionBCLoss(actor)
+    loss = DiffusionPolicyLoss(actor)
     with pytest.raises(KeyError, match="'action'"):
         loss(TensorDict({"observation": obs}, [obs.shape[0]]))
     with pytest.raises(ValueError, match="expert action 'action' has shape"):
@@ -469,7 +469,7 @@ def test_loss_input_errors():
     with pytest.raises(ValueError, match=r"NaN or inf \(first at index \[3, 1\]\)"):
         loss(_batch(obs, bad))
     with pytest.raises(TypeError, match="DiffusionPolicyActor"):
-        DiffusionBCLoss(MCNNDiffusionActor(_bank(), action_spec=SPEC))
+        DiffusionPolicyLoss(MCNNDiffusionActor(_bank(), action_spec=SPEC))
     with pytest.raises(TypeError, match="MCNNDiffusionActor"):
         MCNNDiffusionLoss(actor)
     with pytest.raises(ValueError, match="beta_schedule"):
@@ -551,7 +551,7 @@ def test_short_training_beats_random_on_door_expert(method, door_expert_5, one_t
     steps = 600
     if method in ("epsilon", "x0"):
         actor = DiffusionPolicyActor.from_data(obs, spec, input_norm="zscore", prediction=method, seed=0)
-        loss = DiffusionBCLoss(actor)
+        loss = DiffusionPolicyLoss(actor)
         steps = 2000 if method == "epsilon" else steps
     elif method == "mcnn_diffusion":
         actor = MCNNDiffusionActor(build_memories(obs, act, method="random", fraction=0.1, seed=0), action_spec=spec,

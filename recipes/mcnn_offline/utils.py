@@ -1193,7 +1193,7 @@ def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed:
             MCNNDiffusionActor,
             make_torchrl_diffusion_actor,
         )
-        from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss
+        from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss
 
         if method == "torchrl_diffusion":  # as TorchRL ships it: raw observation, 100 linear-beta steps
             actor, loss = make_torchrl_diffusion_actor(obs.shape[-1], spec, num_steps=int(bb.get("torchrl_num_steps", 100)))
@@ -1204,7 +1204,7 @@ def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed:
         if method in ("diffusion_bc", "diffusion_bc_x0"):
             prediction = "epsilon" if method == "diffusion_bc" else "x0"
             actor = DiffusionPolicyActor.from_data(obs, spec, input_norm=norm, prediction=prediction, **kw)
-            return actor, DiffusionBCLoss(actor), None
+            return actor, DiffusionPolicyLoss(actor), None
         loc, scale, clip = input_normalization(obs, norm)
         if method == "mcnn_diffusion":
             bank = build_memories(obs, act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,

@@ -554,7 +554,7 @@ class DiffusionPolicyActor(TensorDictSequential):
     """Diffusion-BC: a TensorDictSequential of the input scaler and the DDPM sampler.
 
     Reads ``"observation"``, writes ``("diffusion", "observation")`` (the normalized input) and
-    ``"action"``. Train it with :class:`~torchrl_mcnn.objectives.diffusion.DiffusionBCLoss`.
+    ``"action"``. Train it with :class:`~torchrl_mcnn.objectives.diffusion.DiffusionPolicyLoss`.
 
     Args:
         obs_dim: ``D``.

@@ -1,12 +1,12 @@
 """Losses (TorchRL loss modules).
 
 * :mod:`~torchrl_mcnn.objectives.mcnn`: :class:`MCNNLoss`, behaviour cloning through the memory blend;
-* :mod:`~torchrl_mcnn.objectives.diffusion`: :class:`DiffusionBCLoss` (epsilon or x0) and :class:`MCNNDiffusionLoss`;
+* :mod:`~torchrl_mcnn.objectives.diffusion`: :class:`DiffusionPolicyLoss` (epsilon or x0) and :class:`MCNNDiffusionLoss`;
 * :mod:`~torchrl_mcnn.objectives.bet`: :class:`BeTLoss` and :class:`MCNNBeTLoss` (focal bin loss + offset MSE).
 """
 
 from torchrl_mcnn.objectives.bet import BeTLoss, MCNNBeTLoss, focal_loss
-from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss
+from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss
 from torchrl_mcnn.objectives.mcnn import MCNNLoss
 
-__all__ = ["MCNNLoss", "DiffusionBCLoss", "MCNNDiffusionLoss", "BeTLoss", "MCNNBeTLoss", "focal_loss"]
+__all__ = ["MCNNLoss", "DiffusionPolicyLoss", "MCNNDiffusionLoss", "BeTLoss", "MCNNBeTLoss", "focal_loss"]

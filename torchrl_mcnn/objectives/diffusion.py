@@ -1,4 +1,4 @@
-"""Diffusion losses: :class:`DiffusionBCLoss` (Diffusion-BC, epsilon or x0) and :class:`MCNNDiffusionLoss`.
+"""Diffusion losses: :class:`DiffusionPolicyLoss` (Diffusion-BC, epsilon or x0) and :class:`MCNNDiffusionLoss`.
 
 Both are the official ``p_losses`` at a uniform random step ``t``: ``x_t = sqrt(abar_t) a + sqrt(1 - abar_t) eps``
 with the expert action ``a`` in normalized units, then an MSE on the noise (epsilon prediction), on the clean
@@ -10,10 +10,10 @@ Examples:
     >>> from tensordict import TensorDict
     >>> from torchrl_mcnn.memories.builders import build_memories
     >>> from torchrl_mcnn.modules.diffusion import DiffusionPolicyActor, MCNNDiffusionActor
-    >>> from torchrl_mcnn.objectives.diffusion import DiffusionBCLoss, MCNNDiffusionLoss
+    >>> from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss
     >>> obs, act = torch.randn(256, 4), torch.rand(256, 2) * 2 - 1
     >>> batch = TensorDict({"observation": obs, "action": act}, [256])
-    >>> loss = DiffusionBCLoss(DiffusionPolicyActor.from_data(obs, action_dim=2))
+    >>> loss = DiffusionPolicyLoss(DiffusionPolicyActor.from_data(obs, action_dim=2))
     >>> loss(batch)["loss_diffusion"].backward()
     >>> mcnn = MCNNDiffusionLoss(MCNNDiffusionActor(build_memories(obs, act, method="random", seed=0)))
     >>> out = mcnn(batch)
@@ -36,7 +36,7 @@ from torchrl_mcnn.functional import squash
 from torchrl_mcnn.modules.diffusion import DIFFUSION_OBS_KEY, DiffusionPolicyActor, MCNNDiffusionActor
 from torchrl_mcnn.objectives.common import ImitationLoss
 
-__all__ = ["DiffusionBCLoss", "MCNNDiffusionLoss"]
+__all__ = ["DiffusionPolicyLoss", "MCNNDiffusionLoss"]
 
 
 class _DiffusionLossBase(ImitationLoss):
@@ -116,7 +116,7 @@ class _DiffusionLossBase(ImitationLoss):
         return t, noise, sampler.schedule.q_sample(a_norm, t, noise)
 
 
-class DiffusionBCLoss(_DiffusionLossBase):
+class DiffusionPolicyLoss(_DiffusionLossBase):
     """Diffusion-BC: the denoising MSE of a :class:`~torchrl_mcnn.modules.diffusion.DiffusionPolicyActor`.
 
     The target follows the actor's ``prediction``: the noise for ``"epsilon"`` (the official
@@ -138,7 +138,7 @@ class DiffusionBCLoss(_DiffusionLossBase):
     def __init__(self, actor_network: DiffusionPolicyActor, *, reduction: Literal["mean", "sum", "none"] | None = "mean"):
         if not isinstance(actor_network, DiffusionPolicyActor):
             raise TypeError(
-                f"DiffusionBCLoss needs a DiffusionPolicyActor, got {type(actor_network).__name__} (MCNN+Diffusion: "
+                f"DiffusionPolicyLoss needs a DiffusionPolicyActor, got {type(actor_network).__name__} (MCNN+Diffusion: "
                 "MCNNDiffusionLoss; TorchRL's DiffusionActor: torchrl.objectives.DiffusionBCLoss)."
             )
         super().__init__(actor_network, reduction=reduction)
