@@ -263,7 +263,7 @@ def run_select_cell(job: dict) -> list[dict]:
         def snap(step, policy=policy, snaps=snaps, val=val):
             snaps.save(step, policy)
             val[step] = utils.rollout_scores(policy, ds, cfg)
-            return {"validation_normalized": val[step]}
+            return {"validation_score": val[step]}
 
         history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
                                      eval_fn=snap, eval_interval=int(cfg["select"]["interval"]), resume=False)
@@ -1053,7 +1053,7 @@ def run_backbone_job(job: dict) -> list[dict]:
         snapshots.save(step, policy)
         val[step] = utils.rollout_scores(policy, ds, cfg)
         spent[0] += time.perf_counter() - t
-        return {"validation_normalized": val[step]}
+        return {"validation_score": val[step]}
 
     t_train = time.perf_counter()
     history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,

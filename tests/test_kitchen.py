@@ -296,3 +296,37 @@ def test_non_kitchen_results_have_no_subtasks():
     r = evaluate(door, _short("door-human", horizon=5), episodes=1)
     assert r.subtasks_completed is None and r.mean_subtasks_completed is None
     assert r.score_name == "normalized" and r.score == r.normalized_mean
+
+
+def test_recipe_reports_and_selects_on_the_subtask_score(monkeypatch):
+    """The offline recipe's figures carry Kitchen's metric (sub-tasks completed, out of 4) as its headline score,
+    and rollout selection ranks candidates by it."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes" / "mcnn_offline"))
+    import utils
+
+    task = _short("kitchen-complete")
+    env = make_env(task)
+    two = TensorDictModule(_Teleport(env, ["microwave", "kettle"]), ["observation"], ["action"])
+    r = evaluate(two, task, episodes=1, env=env)
+    s = utils.summarize(r)
+    assert s["score_name"] == "subtasks_completed" and s["score"] == 2.0 and s["subtasks_completed_mean"] == 2.0
+    assert s["normalized_mean"] == 50.0
+
+    calls = []
+
+    def fake_eval(policy, ds, episodes, seed, env=None, diagnostics=True):
+        calls.append((episodes, seed))
+        return r, {}
+
+    monkeypatch.setattr(utils, "run_eval", fake_eval)
+    cfg = {"select": {"val_episodes": 3, "val_seed": 50_000}}
+    assert utils.rollout_scores(two, None, cfg) == 2.0  # the sub-task count, not the normalized 50
+    assert calls == [(3, 50_000)]  # the validation seeds
+    env.close()
+
+    door = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 28), ["observation"], ["action"])
+    s = utils.summarize(evaluate(door, _short("door-human", horizon=5), episodes=1))
+    assert s["score_name"] == "normalized" and s["score"] == s["normalized_mean"] and s["subtasks_completed_mean"] is None

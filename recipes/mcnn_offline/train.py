@@ -69,14 +69,15 @@ def run(cfg) -> dict:
         if selecting and (step % sel_interval == 0 or last):
             snapshots.save(step, policy)
             if rollout_es:  # validation seeds, never the eval seeds
-                record["validation_normalized"] = utils.rollout_scores(policy, ds, cfg)
+                record["validation_score"] = utils.rollout_scores(policy, ds, cfg)
         if eval_interval and (step % eval_interval == 0 or last):
             result, diag = utils.run_eval(policy, ds, cfg["eval"]["episodes"], cfg["eval"]["seed"])
             record.update(utils.summarize(result), **diag)
             if logger is not None:
-                for k in ("normalized_mean", "success_rate", "return_mean", *diag):
-                    logger.log_scalar(f"eval/{k}", record[k], step=step)
-            log.info("step %d: normalized %.1f success %.2f %s", step, record["normalized_mean"],
+                for k in ("score", "normalized_mean", "success_rate", "return_mean", *diag):
+                    if record[k] is not None:
+                        logger.log_scalar(f"eval/{k}", record[k], step=step)
+            log.info("step %d: %s %.2f success %.2f %s", step, record["score_name"], record["score"],
                      record["success_rate"], diag)
         return record
 
@@ -95,7 +96,7 @@ def run(cfg) -> dict:
     # 3b. selection: the stopping step, and for the variant its k and lambda (rollout or holdout, see select.mode)
     selection = {}
     if selecting:
-        val_scores = {r["step"]: r["validation_normalized"] for r in history if "validation_normalized" in r}
+        val_scores = {r["step"]: r["validation_score"] for r in history if "validation_score" in r}
         policy, selection = utils.select_policy(cfg["method"], policy, ds, cfg, cfg["seed"], snapshots, val_scores)
 
     # 4. final evaluation on the shared episode seeds
@@ -103,10 +104,12 @@ def run(cfg) -> dict:
     final = {**utils.summarize(result), **diag, "selection": selection, "history": history}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
+        logger.log_scalar("final/score", final["score"], step=cfg["optim"]["steps"])
         logger.log_scalar("final/normalized_mean", final["normalized_mean"], step=cfg["optim"]["steps"])
     log.info(
-        "final: %s %s normalized %.1f success %.2f (%d episodes) -> %s",
-        cfg["task"], cfg["method"], final["normalized_mean"], final["success_rate"], result.episodes, run_dir,
+        "final: %s %s %s %.2f success %.2f (%d episodes) -> %s",
+        cfg["task"], cfg["method"], final["score_name"], final["score"], final["success_rate"], result.episodes,
+        run_dir,
     )
     return final
 

@@ -920,9 +920,17 @@ def make_logger(cfg: Mapping[str, Any], run_dir: Path):
 
 
 def summarize(result: EvalResult) -> dict[str, Any]:
-    """The eval figures the recipe logs."""
+    """The eval figures the recipe logs.
+
+    ``score`` is the task's headline figure (:attr:`EvalResult.score`): the mean completed sub-tasks out of 4 on
+    Franka Kitchen (the paper's metric; ``subtasks_completed_mean``), else the mean normalized score, else the mean
+    return; ``score_name`` says which.
+    """
     norm = result.normalized
     return {
+        "score": result.score,
+        "score_name": result.score_name,
+        "subtasks_completed_mean": result.mean_subtasks_completed,
         "return_mean": result.mean_return,
         "return_std": result.std_return,
         "normalized_mean": float(np.mean(norm)) if norm is not None else math.nan,
@@ -1010,11 +1018,11 @@ class Snapshots:
 
 
 def rollout_scores(policy, ds: Dataset, cfg: Mapping[str, Any], env=None) -> float:
-    """Mean normalized score on the *validation* episode seeds (``select.val_seed``), never the eval seeds."""
+    """The headline score (:attr:`EvalResult.score`: completed sub-tasks on Kitchen, else the mean normalized score,
+    else the mean return) on the *validation* episode seeds (``select.val_seed``), never the eval seeds."""
     sel = cfg["select"]
     result, _ = run_eval(policy, ds, int(sel["val_episodes"]), int(sel["val_seed"]), env=env, diagnostics=False)
-    norm = result.normalized
-    return float(np.mean(norm)) if norm is not None else float(result.mean_return)
+    return float(result.score)
 
 
 def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
