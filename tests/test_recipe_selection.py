@@ -142,3 +142,33 @@ def test_too_few_episodes_to_hold_out(datasets_path, tmp_path):
     cfg["select"]["mode"] = "holdout"
     with pytest.raises(ValueError, match="holding episodes out needs at least 2"):
         train.run(cfg)
+
+
+def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path)
+    cfg["search"] = {"backend": "annoy"}
+    with pytest.raises(ValueError, match=r"'search.backend' is 'annoy'.*'exact', 'faiss', 'ivf', 'auto'"):
+        utils.validate_config(cfg)
+    monkeypatch.setitem(sys.modules, "faiss", None)  # as on a machine without faiss-cpu
+    cfg["search"] = {"backend": "faiss"}
+    with pytest.raises(ImportError, match=r"'search.backend' is 'faiss'.*pip install faiss-cpu"):
+        utils.validate_config(cfg)
+    monkeypatch.delitem(sys.modules, "faiss")
+
+    from torchrl_mcnn import MCNNActor
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    g = torch.Generator().manual_seed(0)
+    bank = MemoryBank.from_tensors(torch.randn(300, 4, generator=g), torch.rand(300, 2, generator=g) * 2 - 1)
+    actor = MCNNActor(bank)
+    seen = []
+
+    def fake_evaluate(policy, task, **kwargs):
+        seen.append(policy.memory_bank.search_backend)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(utils, "evaluate", fake_evaluate)
+    ds = utils.Dataset("x", None, None, None, None, 1, eval_search="ivf")
+    with pytest.raises(RuntimeError, match="stop here"):
+        utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
+    assert seen == ["ivf"] and bank.search_backend == "exact"  # restored, even when the evaluation fails

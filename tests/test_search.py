@@ -425,3 +425,42 @@ def test_index_cache_copies_and_pickles_drop_indices(backend):
 def test_module_docstring_examples_run():
     result = doctest.testmod(search, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 10 and result.failed == 0
+
+
+def test_bank_searching_with_uses_the_backend_inside_the_block_only():
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(4000, 6, generator=g)
+    bank = MemoryBank.from_tensors(obs, torch.rand(4000, 2, generator=g))
+    queries = obs[:50] + 1e-3 * torch.randn(50, 6, generator=g)
+    exact = bank.lookup(queries).index
+    own = bank._search_cache
+    with bank.searching_with("ivf") as b:
+        assert b is bank and bank.search_backend == "ivf"
+        inside = bank.lookup(queries).index
+        index = bank._search_cache.index_for(bank._search_tensors()[1])
+    assert bank.search_backend == "exact" and bank._search_cache is own
+    assert (inside == exact).float().mean() >= 0.95  # approximate, on near-duplicates of the memories
+    with bank.searching_with("ivf"):  # the index is kept between blocks while the memories are unchanged
+        assert bank._search_cache.index_for(bank._search_tensors()[1]) is index
+    with torch.no_grad():
+        bank.observations.mul_(2.0)
+    with bank.searching_with("ivf"):  # ... and rebuilt when they change
+        assert bank._search_cache.index_for(bank._search_tensors()[1]) is not index
+    with bank.searching_with("exact"):
+        assert bank._search_cache is own
+    with pytest.raises(ValueError, match="unknown search backend 'annoy'"):
+        with bank.searching_with("annoy"):
+            pass
+    assert bank.search_backend == "exact" and bank._search_cache is own
+
+
+def test_bank_searching_with_faiss_missing_names_the_package(no_faiss):
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    bank = MemoryBank.from_tensors(torch.randn(10, 2), torch.rand(10, 1))
+    with pytest.raises(ImportError, match="pip install faiss-cpu"):
+        with bank.searching_with("faiss"):
+            pass
+    assert bank.search_backend == "exact"

@@ -15,6 +15,8 @@ num_steps: null           # or keep the first N transitions (PointMaze: 10000, 1
 build: {}                 # passed to the dataset builder when the local dataset is missing
 seed: 0
 device: cpu               # checked up front (a device this machine lacks is an error); training runs on the CPU
+search:                   # how evaluation rollouts search the memories; training lookups are always exact
+  backend: auto           # auto: exact below 100k memories, faiss above (pip install faiss-cpu; else exact) | exact | faiss | ivf
 
 memory:                   # the paper's fixed setting
   builder: neural_gas     # neural_gas | kmeans | random

@@ -101,7 +101,8 @@ def run(cfg) -> dict:
 
     # 4. final evaluation on the shared episode seeds
     result, diag = utils.run_eval(policy, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"])
-    final = {**utils.summarize(result), **diag, "selection": selection, "history": history}
+    final = {**utils.summarize(result), **diag, "selection": selection, "search_backend": ds.eval_search,
+             "history": history}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
         logger.log_scalar("final/score", final["score"], step=cfg["optim"]["steps"])

@@ -156,6 +156,19 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
                                   or x < 0 for x in lambdas):
                 raise ValueError(f"Config key 'interp.lambdas' must be a list of finite numbers >= 0, got {lambdas!r}.")
     _check_device(cfg.get("device", "cpu"))
+    _check_search(cfg)
+
+
+def _check_search(cfg: Mapping[str, Any]) -> None:
+    backend = (cfg.get("search") or {}).get("backend", "exact")
+    from torchrl_mcnn.memories.search import make_index
+
+    try:
+        make_index(backend, num_points=0)  # an unknown name, or faiss asked for and not installed
+    except ValueError as err:
+        raise ValueError(f"Config key 'search.backend' is {backend!r}: {err}") from None
+    except ImportError as err:
+        raise ImportError(f"Config key 'search.backend' is {backend!r}: {err}") from None
 
 
 def _validate_backbone(cfg: Mapping[str, Any], method: str) -> None:
@@ -231,10 +244,11 @@ def default_run_dir(cfg: Mapping[str, Any], root: str | os.PathLike = "outputs")
 #: Config keys that may differ between a checkpoint and the run that resumes it. Everything else (data, method,
 #: memory, network, optimizer, seed, ...) decides what the saved weights and RNG states mean, so a change is refused.
 #: ``optim.steps``: extending (or shortening) a run is legitimate; ``eval.*``, ``logger.*``, ``progress``: evaluation
-#: and reporting only (evaluation draws no training randomness); ``checkpoint.*``: how often to save;
+#: and reporting only (evaluation draws no training randomness), ``search.*`` too (the evaluation search);
+#: ``checkpoint.*``: how often to save;
 #: ``run_dir``: the same folder may be spelled differently; ``download``: where the same dataset comes from.
 RESUMABLE_KEYS: tuple[str, ...] = (
-    "optim.steps", "eval.*", "logger.*", "progress", "checkpoint.*", "run_dir", "download",
+    "optim.steps", "eval.*", "logger.*", "progress", "checkpoint.*", "run_dir", "download", "search.*",
 )
 
 
@@ -301,7 +315,7 @@ def _raise_on_differences(ckpt: Path, saved: Mapping[str, Any], cfg: Mapping[str
 # ----------------------------------------------------------------------------- data
 @dataclass
 class Dataset:
-    """What the recipe trains on."""
+    """What the recipe trains on, and how its evaluations search memories (``search.backend``)."""
 
     name: str
     task: TaskSpec
@@ -309,6 +323,7 @@ class Dataset:
     ref_min: float | None
     ref_max: float | None
     num_episodes: int
+    eval_search: str = "exact"  # the memory search of every rollout (run_eval); training always searches exactly
 
     @property
     def obs(self) -> torch.Tensor:
@@ -462,7 +477,8 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     ref_max = meta.get("ref_max_score", task.ref_max_score)
     n_ep = int(td["episode"].unique().numel())
     logger.info("data: %s, %d transitions in %d episodes", dataset_id, td.shape[0], n_ep)
-    return Dataset(name, task, td.select("observation", "action", "episode"), ref_min, ref_max, n_ep)
+    return Dataset(name, task, td.select("observation", "action", "episode"), ref_min, ref_max, n_ep,
+                   eval_search=str((cfg.get("search") or {}).get("backend", "exact")))
 
 
 # ----------------------------------------------------------------------------- policies
@@ -588,6 +604,20 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
     return out
 
 
+@contextlib.contextmanager
+def evaluation_search(policy, backend: str):
+    """Every memory bank of ``policy`` searches with ``backend`` inside the block (``search.backend``: ``auto`` is
+    exact below ``AUTO_EXACT_MAX_POINTS`` memories and faiss above when it is installed). Training lookups stay
+    exact: an approximate index is rebuilt whenever a loss swaps the memories in."""
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    banks = {id(m): m for m in policy.modules() if isinstance(m, MemoryBank)} if isinstance(policy, torch.nn.Module) else {}
+    with contextlib.ExitStack() as stack:
+        for bank in banks.values():
+            stack.enter_context(bank.searching_with(backend))
+        yield
+
+
 def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
              diagnostics: bool = True) -> tuple[EvalResult, dict[str, float]]:
     """Evaluates ``policy`` on ``episodes`` seeded episodes; ``diagnostics=False`` skips the memory figures."""
@@ -597,10 +627,11 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
         env = make_policy_env(policy, ds.task)
     reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
     try:
-        result = evaluate(
-            policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
-            return_rollouts=want,
-        )
+        with evaluation_search(policy, ds.eval_search):
+            result = evaluate(
+                policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
+                return_rollouts=want,
+            )
     finally:
         if own_env:
             env.close()

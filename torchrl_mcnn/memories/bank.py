@@ -15,6 +15,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
@@ -541,6 +542,40 @@ class MemoryBank(nn.Module):
         make_index(backend, num_points=0, **options)  # validates the name and the options now, not at first lookup
         self.search_backend = backend
         self._search_cache = IndexCache(backend, **options)
+        self._other_caches: dict[str, IndexCache] = {}
+
+    @contextlib.contextmanager
+    def searching_with(self, backend: str):
+        """Lookups inside the block search with ``backend`` (see :meth:`set_search_backend`); the bank's own comes back after.
+
+        For evaluation with a fast index while training keeps the exact search. The index built for
+        ``backend`` is kept between blocks and reused while the memories are unchanged (rebuilt when they
+        change, like every derived tensor), so a run that evaluates often builds it once.
+
+        Examples:
+            >>> import torch
+            >>> bank = MemoryBank.from_tensors(torch.randn(5000, 3), torch.rand(5000, 1))
+            >>> with bank.searching_with("ivf"):
+            ...     bank.search_backend
+            'ivf'
+            >>> bank.search_backend
+            'exact'
+        """
+        if backend == self.search_backend:
+            yield self
+            return
+        from torchrl_mcnn.memories.search import IndexCache, make_index
+
+        cache = self._other_caches.get(backend)
+        if cache is None:
+            make_index(backend, num_points=0)  # the clear errors (unknown name, faiss missing) before anything changes
+            cache = self._other_caches[backend] = IndexCache(backend)
+        own = (self.search_backend, self._search_cache)
+        self.search_backend, self._search_cache = backend, cache
+        try:
+            yield self
+        finally:
+            self.search_backend, self._search_cache = own
 
     # ------------------------------------------------------------------ derived state
     def _state_key(self) -> tuple:
