@@ -378,3 +378,93 @@ def test_window_errors():
     with pytest.raises(ValueError, match="window must be an int"):
         EpisodeWindows(data, 0)
 
+
+
+# ---------------------------------------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def umaze_3000(tmp_path_factory):
+    """A 3000-step UMaze dataset built here (seed 3) in a private MINARI_DATASETS_PATH."""
+    from torchrl_mcnn.data import build_pointmaze_dataset, load_minari_tensordict
+
+    path = tmp_path_factory.mktemp("minari")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(path))
+        build_pointmaze_dataset("umaze", total_steps=3000, seed=3, eval_episodes=3, progress=False)
+        td = load_minari_tensordict("mcnn/pointmaze/umaze-v0")
+    return td
+
+
+class _UniformRandom(torch.nn.Module):
+    def __init__(self, action_dim: int, seed: int = 0):
+        super().__init__()
+        self.action_dim, self.generator = action_dim, torch.Generator().manual_seed(seed)
+
+    def forward(self, observation):
+        return torch.rand((*observation.shape[:-1], self.action_dim), generator=self.generator) * 2 - 1
+
+
+def _train_bet(method, obs, act, data, env, seed, steps):
+    kw = dict(action_spec=env.action_spec, num_bins=16, window=3, n_layer=2, n_head=2, n_embd=32, seed=seed)
+    torch.manual_seed(seed)
+    if method == "bet":
+        actor = BeTActor.from_data(obs, act, **kw)
+        loss = BeTLoss(actor)
+    else:
+        bank = build_memories(obs, act, method="random", fraction=0.1, seed=seed)
+        # lambda 10 (the MLP's): at the official 1, w is about 0.7 on these 8-D z-scored states, so a random
+        # memory's noisy action makes most of every action (training action error 0.36 against 0.54 for the
+        # mean action; 0 of 10 goals reached after 1000 steps)
+        actor = MCNNBeTActor.from_data(bank, obs, act, lamda=10.0, **kw)
+        loss = MCNNBeTLoss(actor)
+    opt = torch.optim.AdamW(actor.parameters(), lr=1e-3, weight_decay=2e-4)
+    windows = EpisodeWindows(data, 3)
+    g = torch.Generator().manual_seed(seed)
+    first = last = None
+    for _ in range(steps):
+        out = loss(windows.sample(256, g))
+        total = out["loss_bin"] + out["loss_offset"]
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        first = total.item() if first is None else first
+        last = total.item()
+    assert last < first
+    return actor.eval()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["bet", "mcnn_bet"])
+def test_short_training_beats_random_on_pointmaze_umaze(method, umaze_3000):
+    """3000 steps of a small trunk on 3000 UMaze steps, 2 training seeds: goals reached more often than at random.
+
+    Averaged over 2 seeds because BeT at this budget varies a lot with its initialisation (measured: 27% to 67%
+    of goals for the same data). On door-expert BeT needs far more steps than this suite can afford: its k-means
+    bins in 28 dimensions reach a training action error like MLP-BC's, but its rollouts drift off the demos.
+    """
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_mcnn.envs.factory import make_env
+    from torchrl_mcnn.evaluation import evaluate
+    from torchrl_mcnn.modules.bet import make_bet_env_transform
+    from torchrl_mcnn.tasks import get_task
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    task = get_task("pointmaze-umaze")
+    env, window_env = make_env(task), make_env(task)
+    window_env.append_transform(make_bet_env_transform(3))
+    try:
+        td = umaze_3000
+        obs, act = td["observation"], td["action"].clamp(-1, 1)
+        data = TensorDict({"observation": obs, "action": act, "episode": td["episode"]}, obs.shape[:1])
+        rates = []
+        for seed in (0, 1):
+            actor = _train_bet(method, obs, act, data, env, seed, steps=3000)
+            rates.append(evaluate(actor, task, episodes=20, seed=0, env=window_env).success_rate)
+        ran = evaluate(TensorDictModule(_UniformRandom(2), ["observation"], ["action"]), task, episodes=20,
+                       seed=0, env=env)
+        assert sum(rates) / 2 >= ran.success_rate + 0.2, (method, rates, ran.success_rate)
+    finally:
+        window_env.close()
+        env.close()
+        torch.set_num_threads(before)
