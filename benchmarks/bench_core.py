@@ -47,6 +47,28 @@ def best_time(fn, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> f
     return best
 
 
+def paired_best_time(fn_a, fn_b, repeat: int = 30, warmup: int = 3, min_time: float = 0.0) -> tuple[float, float]:
+    """Best wall times ``(a, b)`` in seconds, calling ``fn_a`` and ``fn_b`` in alternation.
+
+    For a ratio on a shared machine: the two see the same load at the same moments, where two
+    ``best_time`` calls one after the other can fall in a quiet and a busy stretch.
+    """
+    for _ in range(warmup):
+        fn_a(), fn_b()
+    best_a = best_b = float("inf")
+    start = time.perf_counter()
+    i = 0
+    while i < repeat or (time.perf_counter() - start) < min_time:
+        t = time.perf_counter()
+        fn_a()
+        best_a = min(best_a, time.perf_counter() - t)
+        t = time.perf_counter()
+        fn_b()
+        best_b = min(best_b, time.perf_counter() - t)
+        i += 1
+    return best_a, best_b
+
+
 # ------------------------------------------------------------------------------------------ lookup
 def bench_lookup(dim: int = 45) -> list[dict]:
     print(f"\n== nearest-memory lookup (MemoryBank.lookup, exact), D = {dim} ==")

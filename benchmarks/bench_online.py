@@ -39,7 +39,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 from _data import trajectory_dataset  # noqa: E402
-from bench_core import best_time  # noqa: E402
+from bench_core import best_time, paired_best_time  # noqa: E402
 
 from torchrl_mcnn.memories.bank import MemoryBank  # noqa: E402
 
@@ -111,14 +111,16 @@ def bench_update(batch: int = 256, memories: int = 2_000, dim: int = 39, act_dim
         return step
 
     results = {"batch": batch, "memories": memories, "D": dim, "A": act_dim}
-    # TD3+BC: deterministic actors
+    # TD3+BC: deterministic actors. Both steps alternate in one timing loop (paired_best_time), so a
+    # change in the machine's load hits both alike.
     torch.manual_seed(0)
     mlp_td3 = TD3BCLoss(mlp_module("action"), q_net(), action_spec=spec)
-    t_mlp = best_time(make_step(mlp_td3, SoftUpdate(mlp_td3, tau=0.005)), repeat=30, warmup=3, min_time=1.0)
     torch.manual_seed(0)
     mcnn_td3 = TD3BCLoss(MCNNActor(bank, action_spec=spec), q_net(), action_spec=spec)
     share_memories(mcnn_td3)
-    t_mcnn = best_time(make_step(mcnn_td3, SoftUpdate(mcnn_td3, tau=0.005)), repeat=30, warmup=3, min_time=1.0)
+    t_mlp, t_mcnn = paired_best_time(make_step(mlp_td3, SoftUpdate(mlp_td3, tau=0.005)),
+                                     make_step(mcnn_td3, SoftUpdate(mcnn_td3, tau=0.005)),
+                                     repeat=30, warmup=3, min_time=2.0)
     results["td3bc"] = {"mlp_ms": t_mlp * 1e3, "mcnn_ms": t_mcnn * 1e3, "ratio": t_mcnn / t_mlp}
     # SAC: probabilistic actors, the same distribution head
     torch.manual_seed(0)
@@ -132,10 +134,11 @@ def bench_update(batch: int = 256, memories: int = 2_000, dim: int = 39, act_dim
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
     )
     mlp_sac = SACLoss(mlp_prob, q_net())
-    t_mlp_sac = best_time(make_step(mlp_sac, SoftUpdate(mlp_sac, tau=0.005)), repeat=30, warmup=3, min_time=1.0)
     torch.manual_seed(0)
     mcnn_sac = SACLoss(ProbabilisticMCNNActor(MCNNActor(bank, action_spec=spec, out_key="loc")), q_net())
-    t_mcnn_sac = best_time(make_step(mcnn_sac, SoftUpdate(mcnn_sac, tau=0.005)), repeat=30, warmup=3, min_time=1.0)
+    t_mlp_sac, t_mcnn_sac = paired_best_time(make_step(mlp_sac, SoftUpdate(mlp_sac, tau=0.005)),
+                                             make_step(mcnn_sac, SoftUpdate(mcnn_sac, tau=0.005)),
+                                             repeat=30, warmup=3, min_time=2.0)
     results["sac"] = {"mlp_ms": t_mlp_sac * 1e3, "mcnn_ms": t_mcnn_sac * 1e3, "ratio": t_mcnn_sac / t_mlp_sac}
     for name in ("td3bc", "sac"):
         r = results[name]

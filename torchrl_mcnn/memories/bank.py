@@ -566,10 +566,11 @@ class MemoryBank(nn.Module):
             return
         from torchrl_mcnn.memories.search import IndexCache, make_index
 
-        cache = self._other_caches.get(backend)
+        caches = self.__dict__.setdefault("_other_caches", {})  # (absent on a bank unpickled from an older version)
+        cache = caches.get(backend)
         if cache is None:
             make_index(backend, num_points=0)  # the clear errors (unknown name, faiss missing) before anything changes
-            cache = self._other_caches[backend] = IndexCache(backend)
+            cache = caches[backend] = IndexCache(backend)
         own = (self.search_backend, self._search_cache)
         self.search_backend, self._search_cache = backend, cache
         try:
