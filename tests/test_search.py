@@ -464,3 +464,17 @@ def test_bank_searching_with_faiss_missing_names_the_package(no_faiss):
         with bank.searching_with("faiss"):
             pass
     assert bank.search_backend == "exact"
+
+
+@pytest.mark.parametrize("width", [1, 63, 64, 200, 2000])
+def test_row_min_first_numpy_path_equals_the_two_level_reduction_and_min(width):
+    """The CPU path (numpy argmin) and the other devices' path (two-level amin/min, run here on a tensor that
+    requires grad) both give ``min(dim=1)``: values and the first index of a tie."""
+    from torchrl_mcnn.memories.search import _row_min_first
+
+    g = torch.Generator().manual_seed(width)
+    scores = torch.randint(0, 5, (37, width), generator=g).float()  # many ties
+    ref_v, ref_i = scores.min(dim=1)
+    for s in (scores, scores.double(), scores.clone().requires_grad_(True)):
+        v, i = _row_min_first(s, 64)
+        assert torch.equal(i, ref_i) and torch.equal(v.detach().float(), ref_v)

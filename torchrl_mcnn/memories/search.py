@@ -91,13 +91,18 @@ _FAISS_MISSING = (
 
 # ------------------------------------------------------------------------------------------ exact
 def _row_min_first(scores: torch.Tensor, group: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``scores.min(dim=1)`` (values, first index of the minimum), by a two-level reduction.
+    """``scores.min(dim=1)`` (values, first index of the minimum): numpy's argmin on CPU, else a two-level reduction.
 
     ``Tensor.min(dim)`` with indices runs at about a third of the speed of ``amin`` on CPU; here
     ``amin`` reduces each group of ``group`` columns, the (small) group minima give the first
     group holding the row minimum, and ``min`` runs only inside that group. Ties resolve to the
     first index, as ``min`` does.
     """
+    if scores.device.type == "cpu" and scores.dtype in (torch.float32, torch.float64) and not scores.requires_grad:
+        # numpy's argmin is vectorised: about 4x this two-level reduction on CPU (B 256 x M 2000: 0.055 against
+        # 0.22 ms; 1024 x 10k: 1.6 against 7.1 ms), and it also returns the first index of a tie
+        index = torch.from_numpy(scores.numpy().argmin(axis=1))
+        return scores.gather(1, index.unsqueeze(1)).squeeze(1), index
     r, w = scores.shape
     w0 = (w // group) * group
     if w0 == 0:
@@ -162,7 +167,8 @@ def exact_nearest(
     if base_sq is None:
         base_sq = (base * base).sum(-1)
     if n == 1:
-        return torch.addmv(base_sq, base, queries[0], beta=1.0, alpha=-2.0).min(dim=0).indices.reshape(1)
+        scores = torch.addmv(base_sq, base, queries[0], beta=1.0, alpha=-2.0)
+        return _row_min_first(scores.unsqueeze(0), group)[1]
     out = torch.empty(n, dtype=torch.long, device=queries.device)
     if n == 0:
         return out
