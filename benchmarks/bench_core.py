@@ -32,41 +32,36 @@ from torchrl_mcnn.memories import builders  # noqa: E402
 from torchrl_mcnn.memories.bank import MemoryBank, nearest_neighbors  # noqa: E402
 
 
-def best_time(fn, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> float:
-    """Best wall time of ``fn()`` in seconds over ``repeat`` runs (after ``warmup``)."""
+def best_times(*fns, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> list[float]:
+    """Best wall time in seconds of each of ``fns`` over ``repeat`` rounds (after ``warmup``), calling them in turn.
+
+    With several functions, for a ratio on a shared machine: they see the same load at the same moments, where
+    timings taken one after the other can fall in a quiet and a busy stretch.
+    """
     for _ in range(warmup):
-        fn()
-    best = float("inf")
+        for fn in fns:
+            fn()
+    best = [float("inf")] * len(fns)
     start = time.perf_counter()
     i = 0
     while i < repeat or (time.perf_counter() - start) < min_time:
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
+        for j, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            best[j] = min(best[j], time.perf_counter() - t)
         i += 1
     return best
 
 
-def paired_best_time(fn_a, fn_b, repeat: int = 30, warmup: int = 3, min_time: float = 0.0) -> tuple[float, float]:
-    """Best wall times ``(a, b)`` in seconds, calling ``fn_a`` and ``fn_b`` in alternation.
+def best_time(fn, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> float:
+    """Best wall time of ``fn()`` in seconds over ``repeat`` runs (after ``warmup``)."""
+    return best_times(fn, repeat=repeat, warmup=warmup, min_time=min_time)[0]
 
-    For a ratio on a shared machine: the two see the same load at the same moments, where two
-    ``best_time`` calls one after the other can fall in a quiet and a busy stretch.
-    """
-    for _ in range(warmup):
-        fn_a(), fn_b()
-    best_a = best_b = float("inf")
-    start = time.perf_counter()
-    i = 0
-    while i < repeat or (time.perf_counter() - start) < min_time:
-        t = time.perf_counter()
-        fn_a()
-        best_a = min(best_a, time.perf_counter() - t)
-        t = time.perf_counter()
-        fn_b()
-        best_b = min(best_b, time.perf_counter() - t)
-        i += 1
-    return best_a, best_b
+
+def paired_best_time(fn_a, fn_b, repeat: int = 30, warmup: int = 3, min_time: float = 0.0) -> tuple[float, float]:
+    """Best wall times ``(a, b)`` of two functions timed in alternation (see :func:`best_times`)."""
+    a, b = best_times(fn_a, fn_b, repeat=repeat, warmup=warmup, min_time=min_time)
+    return a, b
 
 
 # ------------------------------------------------------------------------------------------ lookup
