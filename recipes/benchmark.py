@@ -461,6 +461,39 @@ def _group(rows: list[dict]) -> tuple[list[str], dict]:
     return cells, by
 
 
+def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
+    """The PointMaze 1M variant job's wall time, exact search against ``search.backend=auto``
+    (``benchmarks/bench_variant_1m.py``), beside the main grid's variant jobs of the same cell (before)."""
+    if not path.exists():
+        return []
+    d = json.loads(path.read_text())
+    runs = d["runs"]
+    cell = {"task": d["task"], "num_steps": d["num_steps"]}
+    before = sorted(round(r["seconds"]) for r in rows
+                    if r["grid"] == "main" and r["method"] == "mcnn_interp" and r["cell"] == cell)
+    lines = [f"## Wall time of the {d['task']} {d['num_steps'] // 1000}k variant job (lookups among "
+             f"{d['memories']:,} memories)", "",
+             f"Command: `{d['command'].strip()}` (`benchmarks/results/variant_1m.json`; 1 torch thread, load average "
+             f"{d['load_average_1m_at_start']:.1f} at the start on {d['cpu_count']} cores). One MLP-BC network "
+             f"({d['train_seconds']:.0f} s of training), then the variant's lambda chosen on "
+             f"{d['val_episodes_per_lambda']} validation episodes per candidate and {d['episodes']} eval episodes, "
+             "with each search in turn.", "",
+             "| search | selection + eval s | job s | lambda | score | success |", "|---|---|---|---|---|---|"]
+    for name, r in runs.items():
+        label = name if name == r.get("searched_with", name) else f"{name} ({r['searched_with']})"
+        lines.append(f"| {label} | {r['seconds']:.0f} | {r['job_seconds']:.0f} | {r['chosen_lambda']:g} | "
+                     f"{_fmt(r['score'])} | {_fmt(100 * r['success_rate'], 0)}% |")
+    lines.append("")
+    if before:
+        lines.append(f"- Before (the main grid's variant jobs of this cell, exact search, 3 seeds): "
+                     f"{', '.join(map(str, before))} s.")
+    for name, r in runs.items():
+        if "speedup_vs_exact" in r:
+            lines.append(f"- `{name}` against the exact search in the same process: **{r['speedup_vs_exact']:.1f}x** "
+                         "on the selection and evaluation.")
+    return lines + [""]
+
+
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     bb = [r for r in rows if r["grid"] == "backbones"]  # reported in their own section only
     rows = [r for r in rows if r["grid"] != "backbones"]
@@ -514,6 +547,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     sel_rows = [r for r in rows if r["grid"] == "select"]
     if sel_rows:
         lines += _select_section(sel_rows, by)
+    lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
         lines += _early_stop_section(es, summary)
