@@ -1188,17 +1188,35 @@ def _online_section(cache: Path) -> list[str]:
             budgets.append(rec["budget"])
     for b in budgets:
         lines += [f"Budget: `{json.dumps(b, sort_keys=True)}`", "",
-                  "| row | actor | loss | offline (step 0) | lowest early | final | steps to 80 | final success | minutes |",
+                  "| row | actor | loss | offline (step 0) | lowest early | final | steps to 80 | success step 0 / final | minutes |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for rec in (r for r in records if r["budget"] == b):
             s = online_grid.summarize_row(rec)
             reach = s["steps_to_80"] if s["steps_to_80"] is not None else "not reached"
             lines.append(f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
-                         f"{s['final']:.1f} | {reach} | {s['success_final']:.2f} | {s['wall_minutes']:.1f} |")
+                         f"{s['final']:.1f} | {reach} | {s['success_offline']:.2f} / {s['success_final']:.2f} | {s['wall_minutes']:.1f} |")
         lines.append("")
-    lines += ["Targets (the MCNN actor above the MLP actor under the same loss on 2 of 3 tasks; its dip at most 5 points",
-              "below its offline score): not judged. At this budget no row learned the task (every score below 6), so",
-              "the comparison says nothing about the memories; two of the three tasks were not run.", ""]
+    lines += ["Targets (the MCNN actor ends above the MLP actor under the same loss on at least 2 of 3 tasks; its dip",
+              "is at most 5 points below its offline score on every task), per budget, from the rows above:", ""]
+    tasks = {b["task"] for b in budgets}
+    for b in budgets:
+        rows = {r["row"]: online_grid.summarize_row(r) for r in records if r["budget"] == b}
+        parts = []
+        for loss in ("td3bc", "iql"):
+            m, p = rows.get(f"mcnn_{loss}"), rows.get(f"mlp_{loss}")
+            if m and p:
+                parts.append(f"{loss}: MCNN {m['final']:.2f} vs MLP {p['final']:.2f} "
+                             f"({'above' if m['final'] > p['final'] else 'not above'})")
+        dips = [f"{n} {r['dip'] - r['offline']:+.1f}" for n, r in rows.items() if n.startswith("mcnn") and
+                math.isfinite(r["dip"]) and math.isfinite(r["offline"])]
+        best = max((r["final"] for r in rows.values()), default=math.nan)
+        best_success = max((r["success_final"] for r in rows.values()), default=math.nan)
+        if dips:
+            parts.append(f"dip minus offline score: {', '.join(dips)}")
+        parts.append(f"best final score of any row {best:.1f} (success {best_success:.2f})")
+        lines.append(f"- {b['task']} (seed {b['seed']}, {b['frames']} online steps): " + "; ".join(parts) + ".")
+    lines += ["", f"Tasks run: {len(tasks)} of 3 ({', '.join(sorted(tasks))}), one seed each: the targets are not "
+              "judged on this evidence.", ""]
     return lines
 
 

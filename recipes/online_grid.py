@@ -120,24 +120,26 @@ def summarize_row(record: dict) -> dict:
     frames = record["budget"]["frames"]
     window = max(0.2 * frames, record["budget"]["eval_interval"])
     start = next((r["normalized_mean"] for r in curve if r["frames"] == 0), math.nan)
+    start_success = next((r["success_rate"] for r in curve if r["frames"] == 0), math.nan)
     early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= window]
     reach = next((r["frames"] for r in curve if r["normalized_mean"] >= 80), None)
     return {"row": record["row"], "offline": start, "dip": min(early) if early else math.nan,
             "last_eval": curve[-1]["normalized_mean"], "final": record["final_normalized"], "steps_to_80": reach,
-            "success_final": record["final_success"], "wall_minutes": curve[-1]["wall_seconds"] / 60}
+            "success_offline": start_success, "success_final": record["final_success"],
+            "wall_minutes": curve[-1]["wall_seconds"] / 60}
 
 
 def report(args) -> str:
     b = budget(args)  # the rows of this budget only
     records = [r for r in read_cache(Path(args.cache)) if r["budget"] == b]
-    lines = ["| row | actor | loss | offline (step 0) | dip (early) | final | steps to 80 | final success | minutes |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| row | actor | loss | offline (step 0) | dip (early) | final | steps to 80 | success step 0 / final | "
+             "minutes |", "|---|---|---|---|---|---|---|---|---|"]
     for rec in records:
         s = summarize_row(rec)
         lines.append(
             f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
             f"{s['final']:.1f} | {s['steps_to_80'] if s['steps_to_80'] is not None else 'not reached'} | "
-            f"{s['success_final']:.2f} | {s['wall_minutes']:.1f} |"
+            f"{s['success_offline']:.2f} / {s['success_final']:.2f} | {s['wall_minutes']:.1f} |"
         )
     table = "\n".join(lines)
     if args.out and records:
