@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "recipes" / "mcnn_offline"))
 import benchmark  # noqa: E402
 import utils  # noqa: E402
 
-from torchrl_mcnn.memories.search import AUTO_EXACT_MAX_POINTS, faiss_available  # noqa: E402
+from torchrl_mcnn.memories.search import IndexCache  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -74,8 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
         actor.blend.lamda = float(chosen)
         r, _ = utils.run_eval(actor, ds, args.episodes, benchmark.EVAL_SEED, diagnostics=False)
         seconds = time.perf_counter() - t1
-        m = actor.memory_bank.num_memories
-        resolved = ("faiss" if m >= AUTO_EXACT_MAX_POINTS and faiss_available() else "exact") if backend == "auto" else backend
+        resolved = IndexCache(backend).resolves_to(actor.memory_bank.num_memories)
         runs[backend] = {"seconds": seconds, "job_seconds": train_s + seconds, "chosen_lambda": chosen,
                          "validation": val, "score": r.score, "success_rate": r.success_rate,
                          "searched_with": resolved}

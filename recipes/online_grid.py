@@ -119,8 +119,8 @@ def summarize_row(record: dict) -> dict:
     curve = sorted(record["curve"], key=lambda r: r["frames"])
     frames = record["budget"]["frames"]
     window = max(0.2 * frames, record["budget"]["eval_interval"])
-    start = next((r["normalized_mean"] for r in curve if r["frames"] == 0), math.nan)
-    start_success = next((r["success_rate"] for r in curve if r["frames"] == 0), math.nan)
+    first = next((r for r in curve if r["frames"] == 0), {"normalized_mean": math.nan, "success_rate": math.nan})
+    start, start_success = first["normalized_mean"], first["success_rate"]
     early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= window]
     reach = next((r["frames"] for r in curve if r["normalized_mean"] >= 80), None)
     return {"row": record["row"], "offline": start, "dip": min(early) if early else math.nan,

@@ -478,3 +478,10 @@ def test_row_min_first_numpy_path_equals_the_two_level_reduction_and_min(width):
     for s in (scores, scores.double(), scores.clone().requires_grad_(True)):
         v, i = _row_min_first(s, 64)
         assert torch.equal(i, ref_i) and torch.equal(v.detach().float(), ref_v)
+
+
+def test_index_cache_resolves_to_names_the_search_a_base_gets():
+    assert IndexCache("exact").resolves_to(10**7) == "exact" and IndexCache("ivf").resolves_to(10) == "ivf"
+    auto = IndexCache("auto")
+    assert auto.resolves_to(AUTO_EXACT_MAX_POINTS - 1) == "exact"
+    assert auto.resolves_to(AUTO_EXACT_MAX_POINTS) == ("faiss" if faiss_available() else "exact")

@@ -75,8 +75,7 @@ def run(cfg) -> dict:
             record.update(utils.summarize(result), **diag)
             if logger is not None:
                 for k in ("score", "normalized_mean", "success_rate", "return_mean", *diag):
-                    if record[k] is not None:
-                        logger.log_scalar(f"eval/{k}", record[k], step=step)
+                    logger.log_scalar(f"eval/{k}", record[k], step=step)
             log.info("step %d: %s %.2f success %.2f %s", step, record["score_name"], record["score"],
                      record["success_rate"], diag)
         return record

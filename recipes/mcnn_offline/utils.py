@@ -159,8 +159,13 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     _check_search(cfg)
 
 
+def search_backend(cfg: Mapping[str, Any]) -> str:
+    """``search.backend`` (``exact`` when the config has no ``search`` group)."""
+    return str((cfg.get("search") or {}).get("backend", "exact"))
+
+
 def _check_search(cfg: Mapping[str, Any]) -> None:
-    backend = (cfg.get("search") or {}).get("backend", "exact")
+    backend = search_backend(cfg)
     from torchrl_mcnn.memories.search import make_index
 
     try:
@@ -478,7 +483,7 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     n_ep = int(td["episode"].unique().numel())
     logger.info("data: %s, %d transitions in %d episodes", dataset_id, td.shape[0], n_ep)
     return Dataset(name, task, td.select("observation", "action", "episode"), ref_min, ref_max, n_ep,
-                   eval_search=str((cfg.get("search") or {}).get("backend", "exact")))
+                   eval_search=search_backend(cfg))
 
 
 # ----------------------------------------------------------------------------- policies
@@ -611,10 +616,10 @@ def evaluation_search(policy, backend: str):
     exact: an approximate index is rebuilt whenever a loss swaps the memories in."""
     from torchrl_mcnn.memories.bank import MemoryBank
 
-    banks = {id(m): m for m in policy.modules() if isinstance(m, MemoryBank)} if isinstance(policy, torch.nn.Module) else {}
     with contextlib.ExitStack() as stack:
-        for bank in banks.values():
-            stack.enter_context(bank.searching_with(backend))
+        for module in policy.modules():  # each module once, shared ones included
+            if isinstance(module, MemoryBank):
+                stack.enter_context(module.searching_with(backend))
         yield
 
 

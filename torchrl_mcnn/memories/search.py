@@ -1050,10 +1050,14 @@ class IndexCache:
         self._faiss_ok = backend == "auto" and faiss_available()
         self._entries: list[tuple[torch.Tensor, tuple, torch.Tensor, SearchIndex]] = []
 
+    def resolves_to(self, num_points: int) -> str:
+        """The search a base of ``num_points`` rows gets: the backend, or for ``"auto"`` ``"exact"`` or ``"faiss"``."""
+        if self.backend != "auto":
+            return self.backend
+        return "exact" if num_points < AUTO_EXACT_MAX_POINTS or not self._faiss_ok else "faiss"
+
     def _uses_exact(self, base: torch.Tensor) -> bool:
-        return self.backend == "exact" or (
-            self.backend == "auto" and (base.shape[0] < AUTO_EXACT_MAX_POINTS or not self._faiss_ok)
-        )
+        return self.resolves_to(base.shape[0]) == "exact"
 
     def index_for(self, base: torch.Tensor, base_sq: torch.Tensor | None = None) -> SearchIndex:
         """The index of ``base``: the cached one if ``base`` is unchanged, else a new one (built)."""
