@@ -62,3 +62,29 @@ def test_early_stop_job_keeps_the_best_validation_weights(datasets_path):
     assert interp["lamda"] in benchmark.INTERP_LAMBDAS
     assert set(interp["validation"]) == {str(x) for x in benchmark.INTERP_LAMBDAS}
     assert len(bc["normalized_per_episode"]) == len(interp["normalized_per_episode"]) == 2
+
+
+def _peer_bc():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import peer_bc
+
+    return peer_bc
+
+
+def test_peer_bc_refuses_the_evaluation_seeds():
+    with pytest.raises(SystemExit, match="validation seeds"):
+        _peer_bc().main(["--val-seed", "10000", "--summary-only"])
+
+
+def test_peer_bc_without_d3rlpy_names_the_package(monkeypatch):
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)  # as if not installed
+    with pytest.raises(SystemExit, match="d3rlpy 2.8.1"):
+        _peer_bc().train_d3rlpy(None, None, None, 0, 1)
+
+
+def test_peer_bc_summary_is_mean_and_standard_error_over_seeds():
+    rows = [{"row": "none", "seed": s, "score": v} for s, v in enumerate([90.0, 100.0, 110.0])]
+    rows.append({"row": "d3rlpy", "seed": 0, "score": 101.0})
+    lines = _peer_bc().summary(rows)
+    assert lines[0].startswith("d3rlpy")  # the peer first
+    assert "100.0 +-  5.8 over 3 seeds (90.0, 100.0, 110.0)" in lines[1]  # se = 10 / sqrt(3)
