@@ -25,6 +25,10 @@ last and the best-on-validation score of each; its rows go to ``benchmarks/resul
 The ``early_stop`` grid trains MLP-BC again on the Adroit cells, scoring it on the validation
 seeds every tenth of training and keeping the best weights (``mlp_bc_es``); the variant built on
 that network, with lambda chosen on the same validation seeds, is ``mcnn_interp_es``.
+
+The ``norms`` grid (``--grid norms --norms none``) trains MLP-BC on the select grid's cells with each input
+normalization named (last step, eval seeds), so that the select grid's targets compare the variant with MLP-BC
+at its strongest normalization, not only at the recipe's default.
 """
 
 from __future__ import annotations
@@ -70,6 +74,8 @@ def _cells(grid: str, quick: bool) -> list[dict]:
         return _backbone_cells()
     if grid == "early_stop":
         return [c for c in _cells("main", False) if not c["task"].startswith("pointmaze")]
+    if grid == "norms":  # MLP-BC with other input normalizations, on the select grid's cells
+        return _cells("select", False)
     if grid == "select":  # the few-demo cells first: a partial run covers what matters most
         first = [("door-expert", 10), ("door-expert", 5), ("pen-expert", 10), ("pen-expert", 5), ("door-human", None),
                  ("door-expert", 25), ("pen-expert", 25), ("door-expert", 100), ("pen-expert", 100)]
@@ -156,6 +162,12 @@ def _jobs(args) -> list[dict]:
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
                                  episodes=episodes, overrides={}, select_interval=args.select_interval))
                 continue
+            if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
+                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+                jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, label=norm,
+                              overrides={"network.input_norm": norm}, input_norm=norm)
+                         for norm in args.norms for seed in args.seeds]
+                continue
             if grid == "ablations":
                 for table, label, over in _ablation_configs():
                     method = over.get("method", "mcnn")
@@ -183,7 +195,8 @@ def _jobs(args) -> list[dict]:
         # tables share is trained once and reported in each of them
         j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v}
         j["key"] = json.dumps(
-            {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps")}, sort_keys=True
+            {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps", "input_norm")
+             if k != "input_norm" or j.get(k) is not None}, sort_keys=True
         )
         alias = (j.get("table"), j.get("label"))
         if j["key"] in unique:
@@ -360,7 +373,8 @@ def run_job(job: dict) -> list[dict]:
     result, diag = utils.run_eval(policy, ds, job["episodes"], EVAL_SEED)
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
     base.update(table=job.get("table"), label=job.get("label"), aliases=job.get("aliases"),
-                n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes, **extra)
+                n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes,
+                input_norm=cfg["network"]["input_norm"], **extra)
     rows = [{**base, "method": job["method"] + suffix, **utils.summarize(result), **diag, "history": history,
              "train_seconds": train_s, "seconds": time.perf_counter() - t0}]
     if job["method"] == "mlp_bc" and job["grid"] in ("main", "early_stop"):
@@ -546,7 +560,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
     if sel_rows:
-        lines += _select_section(sel_rows, by)
+        lines += _select_section(sel_rows, by, [r for r in rows if r["grid"] == "norms"])
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
@@ -623,9 +637,17 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def _select_section(sel: list[dict], main_by: dict) -> list[str]:
-    """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline."""
+def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = ()) -> list[str]:
+    """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
+
+    ``norm_rows`` (the ``norms`` grid) add MLP-BC at other input normalizations; the targets compare the variant
+    with the strongest MLP-BC of each cell, whatever its normalization.
+    """
     cells, by = _group(sel)
+    norm_by: dict = {}
+    for r in norm_rows:
+        norm_by.setdefault((json.dumps(r["cell"], sort_keys=True), f"mlp_bc_{r['input_norm']}"), []).append(r)
+    norm_keys = sorted({k for _, k in norm_by})
     planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
@@ -640,7 +662,8 @@ def _select_section(sel: list[dict], main_by: dict) -> list[str]:
              "seeds. **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
              "step) scored by its held-out action error, pooled over folds and seeds. One choice per cell and mode; each "
              f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
-             "main grid's (same data, same eval seeds).", "",
+             "main grid's (same data, same eval seeds); MLP-BC rows at other input normalizations are the `norms` grid's "
+             "(`python recipes/benchmark.py --grid norms --norms none`, same seeds and eval seeds).", "",
              f"Cells done: **{len(cells)} of {len(planned)}**." + (f" Not run yet: {', '.join(missing)}." if missing else ""),
              "", "| task | data | method | score ± se | per-seed means | success | chosen (k, lambda, step) |",
              "|---|---|---|---|---|---|---|"]
@@ -649,6 +672,8 @@ def _select_section(sel: list[dict], main_by: dict) -> list[str]:
         task, size = _cell_name(json.loads(c))
         entries = [("nn1", "1-NN", main_by.get((c, "nn1"))), ("vinn", "VINN (k = 10)", main_by.get((c, "vinn"))),
                    ("mlp_bc_z", "MLP-BC (old: z-scored input, last step)", main_by.get((c, "mlp_bc")))]
+        entries += [(k, f"MLP-BC (input: {k.removeprefix('mlp_bc_')}, last step)", norm_by.get((c, k)))
+                    for k in norm_keys]
         entries += [(m, SELECT_LABEL[m], by.get((c, m))) for m in SELECT_LABEL]
         for key, label, rs in entries:
             if not rs:
@@ -670,15 +695,21 @@ def _select_section(sel: list[dict], main_by: dict) -> list[str]:
         v = results[(de10, "mlp_bc")][0]["mean"]
         lines.append(f"- Default MLP-BC at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's d3rlpy BC): "
                      f"{'met' if v >= 103 else 'missed'}.")
-    base_keys = ("nn1", "vinn", "mlp_bc", "mlp_bc_es")
+    if (de10, "mlp_bc_none") in results:
+        v = results[(de10, "mlp_bc_none")][0]["mean"]
+        lines.append(f"- MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos: **{_fmt(v)}** "
+                     f"(the peer's 103.8): {'at or above' if v >= 103 else 'below'} 103.")
+    required = ("nn1", "vinn", "mlp_bc", "mlp_bc_es")
     for mode in ("rollout", "holdout"):
         m = f"mcnn_interp_{mode}"
         at_least, above, misses = 0, 0, []
         n = 0
         for c in cells:
-            if (c, m) not in results or not all((c, b) in results for b in base_keys):
+            if (c, m) not in results or not all((c, b) in results for b in required):
                 continue
             n += 1
+            # every baseline of the cell, MLP-BC at each input normalization measured (its strongest counts)
+            base_keys = [b for b in (*required, "mlp_bc_z", *norm_keys) if (c, b) in results]
             best_b = max(base_keys, key=lambda b: results[(c, b)][0]["mean"])
             diff, se = _paired(results[(c, m)][1], results[(c, best_b)][1])
             if results[(c, m)][0]["mean"] >= results[(c, best_b)][0]["mean"] - TOL:
@@ -689,9 +720,10 @@ def _select_section(sel: list[dict], main_by: dict) -> list[str]:
             if all(_paired(results[(c, m)][1], results[(c, b)][1])[0]
                    > _paired(results[(c, m)][1], results[(c, b)][1])[1] for b in base_keys):
                 above += 1
-        lines.append(f"- Variant ({mode} selection) >= max(1-NN, VINN, MLP-BC, early-stopped MLP-BC) in **{at_least} of "
-                     f"{n}** cells (target: every cell); above all four by more than one paired standard error in "
-                     f"**{above}** (target: at least 3)." + (f" Misses: {'; '.join(misses)}." if misses else ""))
+        lines.append(f"- Variant ({mode} selection) >= max(1-NN, VINN, MLP-BC at each input normalization measured, "
+                     f"early-stopped MLP-BC) in **{at_least} of {n}** cells (target: every cell); above all of them by "
+                     f"more than one paired standard error in **{above}** (target: at least 3)."
+                     + (f" Misses: {'; '.join(misses)}." if misses else ""))
     dh = json.dumps({"task": "door-human", "num_episodes": None}, sort_keys=True)
     for mode in ("rollout", "holdout"):
         if (dh, f"mcnn_interp_{mode}") in results:
@@ -892,9 +924,13 @@ def _prebuild(jobs) -> None:
         utils.make_dataset({"task": task, "build": build, "num_episodes": None, "num_steps": None})
 
 
-def main(argv=None) -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The runner's command line (``main`` parses it; tests build jobs from it)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "backbones", "all"], default="main")
+    p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "norms", "backbones", "all"],
+                   default="main")
+    p.add_argument("--norms", nargs="+", default=["none"], choices=["none", "zscore", "zscore_clip", "isotropic"],
+                   help="norms grid: the MLP-BC input normalizations to run")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
     p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")
@@ -927,7 +963,11 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--limit", type=int, default=None, help="run at most this many new jobs")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> None:
+    args = build_parser().parse_args(argv)
     if args.out_dir is not None:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         args.cache, args.out = args.out_dir / "grid.jsonl", args.out_dir / "results.md"

@@ -88,3 +88,32 @@ def test_peer_bc_summary_is_mean_and_standard_error_over_seeds():
     lines = _peer_bc().summary(rows)
     assert lines[0].startswith("d3rlpy")  # the peer first
     assert "100.0 +-  5.8 over 3 seeds (90.0, 100.0, 110.0)" in lines[1]  # se = 10 / sqrt(3)
+
+
+def test_norms_grid_runs_mlp_bc_at_each_normalization_with_distinct_keys():
+    args = benchmark.build_parser().parse_args(
+        ["--grid", "norms", "--norms", "none", "isotropic", "--tasks", "door-expert", "--num-episodes", "10"])
+    jobs = benchmark._jobs(args)
+    assert {(j["input_norm"], j["seed"]) for j in jobs} == {(n, s) for n in ("none", "isotropic") for s in (0, 1, 2)}
+    assert all(j["method"] == "mlp_bc" and j["cell"] == {"task": "door-expert", "num_episodes": 10} for j in jobs)
+    assert len({j["key"] for j in jobs}) == 6  # isotropic (the default: no override) still has its own key
+    none = next(j for j in jobs if j["input_norm"] == "none")
+    assert none["overrides"] == {"network.input_norm": "none"}
+
+
+def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows):
+    de10 = {"task": "door-expert", "num_episodes": 10}
+    sel = [r for r in cached_rows if r["grid"] == "select" and r["cell"] == de10]
+    if not sel:
+        pytest.skip("no select rows for door-expert 10 demos in the cache")
+    main_by = benchmark._group([r for r in cached_rows if r["grid"] == "main"])[1]
+    variant = [r for r in sel if r["method"] == "mcnn_interp_rollout"]
+    # a baseline 1000 points above every variant episode, with the input normalization "none"
+    strong = [{**r, "grid": "norms", "method": "mlp_bc", "input_norm": "none",
+               "normalized_per_episode": [x + 1000.0 for x in r["normalized_per_episode"]],
+               "normalized_mean": r["normalized_mean"] + 1000.0} for r in variant]
+    without = "\n".join(benchmark._select_section(sel, main_by))
+    with_strong = "\n".join(benchmark._select_section(sel, main_by, strong))
+    assert "MLP-BC (input: none, last step)" in with_strong and "MLP-BC (input: none" not in without
+    assert "against mlp_bc_none" in with_strong and "against mlp_bc_none" not in without
+    assert "MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos" in with_strong
