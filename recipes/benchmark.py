@@ -508,6 +508,54 @@ def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
+PEER_ROW_LABEL = {
+    "d3rlpy": "d3rlpy 2.8.1 BC (the peer)",
+    "plain": "ours, input none, bare loop (numpy indices, F.mse_loss)",
+    "none": "ours, input none (BCLoss + replay buffer)",
+    "isotropic": "ours, input isotropic (the recipe's default)",
+    "zscore": "ours, input zscore",
+    "zscore_clip": "ours, input zscore_clip",
+}
+
+
+def _peer_section(path: Path) -> list[str]:
+    """MLP-BC against d3rlpy's BC on validation seeds (``benchmarks/peer_bc.py``): mean and SE over training seeds."""
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return []
+    lines = ["## MLP-BC against the peer's BC (validation seeds)", "",
+             "Command: `PYTHONPATH=<d3rlpy 2.8.1> python benchmarks/peer_bc.py --task door-expert --num-episodes 10 "
+             "--seeds ...` (`benchmarks/results/peer_bc.jsonl`). Every row: 256-256 ReLU MLP, tanh head, Adam 3e-4, "
+             "batch 256, 10k steps, on the same demos, scored by our `evaluate` on validation episode seeds (from "
+             f"{rows[0]['val_seed']}, {rows[0]['eps']} episodes per training seed), never the eval seeds. "
+             "`±` is the standard error over training seeds.", "",
+             "| task | data | row | score ± se | training seeds | per-seed means |", "|---|---|---|---|---|---|"]
+    cells = sorted({(r["task"], r["num_episodes"]) for r in rows})
+    for task, n in cells:
+        for name in PEER_ROW_LABEL:
+            vals = [r["score"] for r in sorted(rows, key=lambda r: r["seed"])
+                    if (r["task"], r["num_episodes"], r["row"]) == (task, n, name)]
+            if not vals:
+                continue
+            se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
+            lines.append(f"| {task} | {n} demos | {PEER_ROW_LABEL[name]} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
+                         f"{len(vals)} | {', '.join(_fmt(v) for v in vals)} |")
+    lines.append("")
+    sources: dict = {}
+    for r in rows:
+        if r.get("source"):
+            sources.setdefault(r["source"], []).append(f"{r['row']} seed {r['seed']}")
+    for src, which in sources.items():
+        lines.append(f"- From {src}: {', '.join(which)}.")
+    lines.append("- The same math, checked: from the same weights and batch, five Adam steps of `MLPBCActor` under "
+                 "torchrl's `BCLoss` give the same losses and weights as a bare `F.mse_loss(tanh(MLP(s)), a)` loop "
+                 "(`tests/test_shipped_parts.py::test_mlp_bc_under_torchrl_bcloss_takes_the_same_steps_as_a_bare_mse_loop`); "
+                 "the rows differ only in their random draws.")
+    return lines + [""]
+
+
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     bb = [r for r in rows if r["grid"] == "backbones"]  # reported in their own section only
     rows = [r for r in rows if r["grid"] != "backbones"]
@@ -561,6 +609,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     sel_rows = [r for r in rows if r["grid"] == "select"]
     if sel_rows:
         lines += _select_section(sel_rows, by, [r for r in rows if r["grid"] == "norms"])
+    lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl")
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:

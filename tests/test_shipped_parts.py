@@ -257,3 +257,30 @@ def test_action_scaler_refuses_unbounded_specs():
         ActionScaler(torch.full((2,), -3e38), torch.full((2,), 3e38))
     scaler = ActionScaler.from_spec(Bounded(-2.0, 2.0, shape=(3,)))
     assert torch.equal(scaler.normalize(torch.tensor([2.0, 0.0, -2.0])), torch.tensor([1.0, 0.0, -1.0]))
+
+
+def test_mlp_bc_under_torchrl_bcloss_takes_the_same_steps_as_a_bare_mse_loop():
+    """Our MLP-BC (input none) under torchrl's BCLoss is d3rlpy's BC step for step: tanh(MLP(s)), MSE, Adam."""
+    import copy
+
+    from torchrl.objectives import BCLoss
+
+    torch.manual_seed(0)
+    obs, act = torch.randn(256, 39), torch.rand(256, 28) * 2 - 1
+    ours = MLPBCActor(torch.zeros(39), torch.ones(39), 28)
+    bare = copy.deepcopy(ours)
+    loss = BCLoss(ours, loss_function="mse")
+    opt_ours, opt_bare = torch.optim.Adam(ours.parameters(), lr=3e-4), torch.optim.Adam(bare.parameters(), lr=3e-4)
+    mlp = bare.module[1].module  # the plain torch MLP, called directly as d3rlpy calls its policy
+    for _ in range(5):
+        l_ours = loss(TensorDict({"observation": obs, "action": act}, [256]))["loss_bc"]
+        opt_ours.zero_grad()
+        l_ours.backward()
+        opt_ours.step()
+        l_bare = torch.nn.functional.mse_loss(torch.tanh(mlp(obs)), act)
+        opt_bare.zero_grad()
+        l_bare.backward()
+        opt_bare.step()
+        torch.testing.assert_close(l_ours, l_bare)
+    for p, q in zip(ours.parameters(), bare.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
