@@ -114,7 +114,8 @@ def summary(rows: list[dict]) -> list[str]:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="door-expert")
-    p.add_argument("--num-episodes", type=int, default=10)
+    p.add_argument("--num-episodes", type=int, default=None, help="keep the first N demos (default 10 without --num-steps)")
+    p.add_argument("--num-steps", type=int, default=None, help="or the first N transitions (PointMaze)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--rows", nargs="+", default=["d3rlpy", "plain", *OURS], choices=["d3rlpy", "plain", *OURS])
     p.add_argument("--steps", type=int, default=10_000)
@@ -123,21 +124,30 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "peer_bc.jsonl")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args(argv)
+    if args.num_episodes is None and args.num_steps is None:
+        args.num_episodes = 10
     if args.val_seed < 50_000:
         raise SystemExit("peer_bc: --val-seed must be >= 50000 (validation seeds); the eval seeds are never used here")
     os.environ.setdefault("MINARI_DATASETS_PATH", str(ROOT / "data_cache" / "minari"))
     torch.set_num_threads(1)
     rows = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()] if args.out.exists() else []
     cell = [r for r in rows if r["task"] == args.task and r["num_episodes"] == args.num_episodes
-            and r["steps"] == args.steps and r["eps"] == args.episodes and r["val_seed"] == args.val_seed]
+            and r.get("num_steps") == args.num_steps and r["steps"] == args.steps and r["eps"] == args.episodes and r["val_seed"] == args.val_seed]
     if not args.summary_only:
         from torchrl_mcnn.data import load_minari_tensordict
+        from torchrl_mcnn.data.loading import load_minari_dataset
         from torchrl_mcnn.envs.factory import make_env
         from torchrl_mcnn.evaluation import evaluate
         from torchrl_mcnn.tasks import TASKS
 
         task = TASKS[args.task]
         td = load_minari_tensordict(task.dataset_id, num_episodes=args.num_episodes)
+        if args.num_steps is not None:
+            if args.num_steps > td.shape[0]:
+                raise SystemExit(f"peer_bc: --num-steps {args.num_steps} but {task.dataset_id} holds {td.shape[0]}")
+            td = td[: args.num_steps]
+        meta = load_minari_dataset(task.dataset_id).storage.metadata  # PointMaze's references live here
+        refs = dict(ref_min=meta.get("ref_min_score", task.ref_min_score), ref_max=meta.get("ref_max_score", task.ref_max_score))
         obs, act = td["observation"], td["action"]
         env = make_env(task)
         low, high = env.action_spec.space.low, env.action_spec.space.high
@@ -153,8 +163,9 @@ def main(argv=None) -> None:
                     actor = train_ours(obs, act, "none" if name == "plain" else name, seed, args.steps, low, high,
                                        bare=name == "plain")
                 train_s = time.perf_counter() - t0
-                result = evaluate(actor, task, episodes=args.episodes, seed=args.val_seed, env=env)
-                row = {"task": args.task, "num_episodes": args.num_episodes, "row": name, "seed": seed,
+                result = evaluate(actor, task, episodes=args.episodes, seed=args.val_seed, env=env, **refs)
+                row = {"task": args.task, "num_episodes": args.num_episodes, "num_steps": args.num_steps, "row": name,
+                       "seed": seed,
                        "steps": args.steps, "eps": args.episodes, "val_seed": args.val_seed,
                        "score": float(result.normalized_mean), "success_rate": result.success_rate, "train_s": train_s}
                 cell.append(row)

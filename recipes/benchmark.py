@@ -532,15 +532,16 @@ def _peer_section(path: Path) -> list[str]:
              f"{rows[0]['val_seed']}, {rows[0]['eps']} episodes per training seed), never the eval seeds. "
              "`±` is the standard error over training seeds.", "",
              "| task | data | row | score ± se | training seeds | per-seed means |", "|---|---|---|---|---|---|"]
-    cells = sorted({(r["task"], r["num_episodes"]) for r in rows})
-    for task, n in cells:
+    cells = sorted({(r["task"], r["num_episodes"], r.get("num_steps")) for r in rows}, key=str)
+    for task, n, n_steps in cells:
+        size = _cell_name({"task": task, "num_episodes": n, "num_steps": n_steps})[1]
         for name in PEER_ROW_LABEL:
             vals = [r["score"] for r in sorted(rows, key=lambda r: r["seed"])
-                    if (r["task"], r["num_episodes"], r["row"]) == (task, n, name)]
+                    if (r["task"], r["num_episodes"], r.get("num_steps"), r["row"]) == (task, n, n_steps, name)]
             if not vals:
                 continue
             se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
-            lines.append(f"| {task} | {n} demos | {PEER_ROW_LABEL[name]} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
+            lines.append(f"| {task} | {size} | {PEER_ROW_LABEL[name]} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
                          f"{len(vals)} | {', '.join(_fmt(v) for v in vals)} |")
     lines.append("")
     sources: dict = {}
