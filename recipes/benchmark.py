@@ -159,8 +159,11 @@ def _jobs(args) -> list[dict]:
                 continue
             if grid == "select":  # one job per cell: its seeds are pooled for the choice of k, lambda and step
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
+                norm = args.input_norm or _base_cfg(args)["network"]["input_norm"]
+                # keys made before the input normalization joined them were all isotropic: those stay valid
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
-                                 episodes=episodes, overrides={}, select_interval=args.select_interval))
+                                 episodes=episodes, overrides={}, select_interval=args.select_interval,
+                                 input_norm=None if norm == "isotropic" else norm))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
@@ -193,7 +196,8 @@ def _jobs(args) -> list[dict]:
         j["val_episodes"] = args.val_episodes
         # overrides equal to the default config are dropped, so the paper setting that several ablation
         # tables share is trained once and reported in each of them
-        j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v}
+        # (a norms-grid job keeps its normalization explicit, so its key does not change with the default)
+        j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v or j["grid"] == "norms"}
         j["key"] = json.dumps(
             {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps", "input_norm")
              if k != "input_norm" or j.get(k) is not None}, sort_keys=True
@@ -242,6 +246,7 @@ def _select_cfg(job: dict) -> dict:
     cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
                num_steps=job["cell"].get("num_steps"), method="mcnn_interp")
     cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED, interval=job["select_interval"])
+    cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
     for k, v in job["overrides"].items():
         _set(cfg, k, v)
     return cfg
@@ -608,8 +613,11 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             )
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
-    if sel_rows:
-        lines += _select_section(sel_rows, by, [r for r in rows if r["grid"] == "norms"])
+    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
+    # one section per network input normalization the select grid ran with, the recipe's default first
+    for norm in sorted({r.get("input_norm", "isotropic") for r in sel_rows}, key=lambda n: (n != default_norm, n)):
+        lines += _select_section([r for r in sel_rows if r.get("input_norm", "isotropic") == norm], by,
+                                 [r for r in rows if r["grid"] == "norms"], default=norm == default_norm)
     lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl")
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -660,7 +668,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
 
 
 SELECT_LABEL = {
-    "mlp_bc": "MLP-BC (input: isotropic, last step)",
+    "mlp_bc": "MLP-BC (input: {norm}, last step)",
     "mlp_bc_es": "MLP-BC, early-stopped (rollout)",
     "mlp_bc_es_holdout": "MLP-BC, early-stopped (holdout)",
     "mcnn_interp_rollout": "**MCNN k-NN variant (rollout selection)**",
@@ -687,7 +695,7 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = ()) -> list[str]:
+def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
     ``norm_rows`` (the ``norms`` grid) add MLP-BC at other input normalizations; the targets compare the variant
@@ -697,11 +705,14 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = ()) 
     norm_by: dict = {}
     for r in norm_rows:
         norm_by.setdefault((json.dumps(r["cell"], sort_keys=True), f"mlp_bc_{r['input_norm']}"), []).append(r)
-    norm_keys = sorted({k for _, k in norm_by})
+    own_norm = sel[0].get("input_norm", "isotropic")
+    norm_keys = sorted({k for _, k in norm_by if k != f"mlp_bc_{own_norm}"})  # its own MLP-BC row is the select job's
     planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
-    lines = ["## Best in every cell: the k-NN variant, rollout or holdout selection (select grid)", "",
+    title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
+        ")" if default else f"; network input {own_norm}, not the recipe's default)")
+    lines = [title, "",
              "Command: `python recipes/benchmark.py --grid select --workers 2` (one job per cell, its 3 training seeds "
              "pooled). Per seed, MLP-BC is trained with the recipe's default input normalization "
              f"(`network.input_norm={first.get('input_norm')}`) and a snapshot every {first.get('select_interval')} steps. "
@@ -724,7 +735,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = ()) 
                    ("mlp_bc_z", "MLP-BC (old: z-scored input, last step)", main_by.get((c, "mlp_bc")))]
         entries += [(k, f"MLP-BC (input: {k.removeprefix('mlp_bc_')}, last step)", norm_by.get((c, k)))
                     for k in norm_keys]
-        entries += [(m, SELECT_LABEL[m], by.get((c, m))) for m in SELECT_LABEL]
+        entries += [(m, SELECT_LABEL[m].format(norm=own_norm), by.get((c, m))) for m in SELECT_LABEL]
         for key, label, rs in entries:
             if not rs:
                 continue
@@ -741,11 +752,11 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = ()) 
                          f"{_fmt(100 * st['success'], 0)}% | {chosen} |")
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
-    if (de10, "mlp_bc") in results:
+    if (de10, "mlp_bc") in results and default:
         v = results[(de10, "mlp_bc")][0]["mean"]
-        lines.append(f"- Default MLP-BC at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's d3rlpy BC): "
+        lines.append(f"- Default MLP-BC (input {own_norm}) at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's d3rlpy BC): "
                      f"{'met' if v >= 103 else 'missed'}.")
-    if (de10, "mlp_bc_none") in results:
+    if (de10, "mlp_bc_none") in results and own_norm != "none":
         v = results[(de10, "mlp_bc_none")][0]["mean"]
         lines.append(f"- MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos: **{_fmt(v)}** "
                      f"(the peer's 103.8): {'at or above' if v >= 103 else 'below'} 103.")
@@ -981,6 +992,8 @@ def build_parser() -> argparse.ArgumentParser:
                    default="main")
     p.add_argument("--norms", nargs="+", default=["none"], choices=["none", "zscore", "zscore_clip", "isotropic"],
                    help="norms grid: the MLP-BC input normalizations to run")
+    p.add_argument("--input-norm", default=None, choices=["none", "zscore", "zscore_clip", "isotropic"],
+                   help="select grid: the network's input normalization (default: the recipe's network.input_norm)")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
     p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")

@@ -117,3 +117,14 @@ def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows)
     assert "MLP-BC (input: none, last step)" in with_strong and "MLP-BC (input: none" not in without
     assert "against mlp_bc_none" in with_strong and "against mlp_bc_none" not in without
     assert "MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos" in with_strong
+
+
+def test_select_jobs_carry_their_network_normalization_in_the_key():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10"]
+    iso = benchmark._jobs(parse([*cell, "--input-norm", "isotropic"]))[0]
+    none = benchmark._jobs(parse([*cell, "--input-norm", "none"]))[0]
+    assert '"input_norm"' not in iso["key"]  # the keys of the rows cached before (all isotropic) stay valid
+    assert '"input_norm": "none"' in none["key"] and none["key"] != iso["key"]
+    assert benchmark._select_cfg(iso)["network"]["input_norm"] == "isotropic"
+    assert benchmark._select_cfg(none)["network"]["input_norm"] == "none"
