@@ -516,8 +516,8 @@ def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
 PEER_ROW_LABEL = {
     "d3rlpy": "d3rlpy 2.8.1 BC (the peer)",
     "plain": "ours, input none, bare loop (numpy indices, F.mse_loss)",
-    "none": "ours, input none (BCLoss + replay buffer)",
-    "isotropic": "ours, input isotropic (the recipe's default)",
+    "none": "ours, input none (BCLoss + replay buffer; the recipe's default)",
+    "isotropic": "ours, input isotropic (the recipe's default before 2026-12-15)",
     "zscore": "ours, input zscore",
     "zscore_clip": "ours, input zscore_clip",
 }
@@ -559,6 +559,24 @@ def _peer_section(path: Path) -> list[str]:
                  "torchrl's `BCLoss` give the same losses and weights as a bare `F.mse_loss(tanh(MLP(s)), a)` loop "
                  "(`tests/test_shipped_parts.py::test_mlp_bc_under_torchrl_bcloss_takes_the_same_steps_as_a_bare_mse_loop`); "
                  "the rows differ only in their random draws.")
+    lines.append("")
+    hold_path = path.with_name("input_norm_holdout.jsonl")
+    if hold_path.exists():
+        hold = [json.loads(line) for line in hold_path.read_text().splitlines() if line.strip()]
+        lines += ["### Choosing the normalization from the demonstrations alone", "",
+                  "Command: `python benchmarks/input_norm_holdout.py --task T --num-episodes N|--num-steps N` "
+                  "(`benchmarks/results/input_norm_holdout.jsonl`): MLP-BC's mean squared action error (normalized "
+                  "units) on held-out episodes, the recipe's leave-episodes-out folds, after the last of 10k steps; "
+                  "training seed 0; no rollout. Beside it, the validation-rollout score of the table above. "
+                  "`network.input_norm=auto` picks the lowest held-out error.", "",
+                  "| task | data | input | held-out MSE (last step) | validation score |", "|---|---|---|---|---|"]
+        for r in hold:
+            size = _cell_name({"task": r["task"], "num_episodes": r["num_episodes"], "num_steps": r["num_steps"]})[1]
+            vals = [p["score"] for p in rows if p["task"] == r["task"] and p["row"] == r["norm"]
+                    and p["num_episodes"] == r["num_episodes"] and p.get("num_steps") == r["num_steps"]]
+            val = f"{_fmt(float(np.mean(vals)))} ({len(vals)} seeds)" if vals else "–"
+            lines.append(f"| {r['task']} | {size} | {r['norm']} | {r['heldout_mse_last']:.4f} | {val} |")
+        lines.append("")
     return lines + [""]
 
 
@@ -1343,7 +1361,8 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
     lines = ["## Backbones (diffusion and behaviour transformers)", "",
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
-             "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input `isotropic` (memories "
+             "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input "
+             f"{', '.join(f'`{n}`' for n in sorted({r.get('input_norm', 'isotropic') for r in bb}))} (memories "
              "searched z-scored), trained and evaluated on the CPU with 1 torch thread per job, `nice -n 5`, on the shared 2-core "
              "machine while other jobs ran (load average 7-10), so wall times are several times an idle machine's.", "",
              f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "

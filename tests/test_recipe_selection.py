@@ -172,3 +172,57 @@ def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monk
     with pytest.raises(RuntimeError, match="stop here"):
         utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
     assert seen == ["ivf"] and bank.search_backend == "exact"  # restored, even when the evaluation fails
+
+
+def test_input_norm_auto_picks_the_lowest_heldout_error_and_never_rolls_out(datasets_path, tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["network"]["input_norm"] = "auto"
+    cfg["select"]["early_stop"] = False  # (rollout early stopping would read validation seeds of its own)
+    utils.validate_config(cfg)  # "auto" is a valid setting
+    seen_seeds = []
+    real_run_eval = utils.run_eval
+
+    def spy(policy, ds, episodes, seed, env=None, diagnostics=True):
+        seen_seeds.append(seed)
+        return real_run_eval(policy, ds, episodes, seed, env=env, diagnostics=diagnostics)
+
+    monkeypatch.setattr(utils, "run_eval", spy)
+    final = train.run(cfg)
+    record = final["input_norm_selection"]
+    assert set(record["heldout_mse"]) == set(utils.AUTO_INPUT_NORMS)
+    assert all(torch.isfinite(torch.tensor(e)) for e in record["heldout_mse"].values())
+    assert record["chosen"] == min(record["heldout_mse"], key=record["heldout_mse"].get)
+    assert final["input_norm"] == record["chosen"]
+    assert set(seen_seeds) == {1000}  # the choice ran no rollout: only the final evaluation's seeds
+    # the trained actor's input statistics are those of the chosen normalization
+    run_dir = Path(cfg["run_dir"])
+    assert json.loads((run_dir / "input_norm.json").read_text())["chosen"] == record["chosen"]
+    # resolving again (a resumed run) reads the cached choice instead of training the folds again
+    monkeypatch.setattr(utils, "holdout_table", lambda *a, **k: pytest.fail("the folds were trained again"))
+    ds = utils.make_dataset(cfg)
+    again, rec2 = utils.resolve_input_norm(ds, cfg, cfg["seed"], run_dir=run_dir)
+    assert again["network"]["input_norm"] == record["chosen"] and rec2 == record
+    assert cfg["network"]["input_norm"] == "auto"  # the given config (saved in checkpoints) is left as it was
+
+
+def test_input_norm_auto_leaves_methods_without_a_network_input_alone(datasets_path, tmp_path):
+    for method in ("nn1", "mcnn"):
+        cfg = _cfg(tmp_path, method=method)
+        cfg["network"]["input_norm"] = "auto"
+        out, record = utils.resolve_input_norm(None, cfg, 0)
+        assert record is None and out["network"]["input_norm"] == "auto"
+
+
+def test_unknown_input_norm_names_auto_as_an_option(tmp_path):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["network"]["input_norm"] = "pca"
+    with pytest.raises(ValueError, match="or 'auto'"):
+        utils.validate_config(cfg)
+
+
+def test_make_policy_refuses_an_unresolved_auto(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["network"]["input_norm"] = "auto"
+    ds = utils.make_dataset(cfg)
+    with pytest.raises(ValueError, match="call resolve_input_norm"):
+        utils.make_policy("mlp_bc", ds, cfg, seed=0)

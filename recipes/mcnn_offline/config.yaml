@@ -46,7 +46,7 @@ oversample:               # mlp_bc_oversample: the rebuttal baseline
 
 network:
   num_cells: [256, 256]
-  input_norm: isotropic   # the network's input: none | zscore | zscore_clip | isotropic (memories are searched z-scored)
+  input_norm: none        # the network's input: none | zscore | zscore_clip | isotropic | auto (chosen by held-out action error); memories are searched z-scored
 
 optim:
   lr: 3.0e-4

@@ -45,6 +45,9 @@ def run(cfg) -> dict:
 
     # 1. data: a local Minari dataset (built here if it is a project dataset)
     ds = utils.make_dataset(cfg)
+    # 1b. network.input_norm=auto: chosen by MLP-BC's held-out action error (no rollout); the checkpoint keeps "auto"
+    given_cfg = cfg
+    cfg, norm_choice = utils.resolve_input_norm(ds, cfg, cfg["seed"], run_dir=run_dir)
 
     # 2. policy and loss
     policy, loss, bank = utils.make_policy(cfg["method"], ds, cfg, seed=cfg["seed"])
@@ -88,7 +91,7 @@ def run(cfg) -> dict:
         history = utils.train_policy(
             policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
             checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=interval,
-            log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=cfg,
+            log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=given_cfg,
             **utils.backbone_optimizer(cfg, cfg["method"]),
         )
 
@@ -101,7 +104,7 @@ def run(cfg) -> dict:
     # 4. final evaluation on the shared episode seeds
     result, diag = utils.run_eval(policy, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"])
     final = {**utils.summarize(result), **diag, "selection": selection, "search_backend": ds.eval_search,
-             "history": history}
+             "input_norm": cfg["network"].get("input_norm"), "input_norm_selection": norm_choice, "history": history}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
         logger.log_scalar("final/score", final["score"], step=cfg["optim"]["steps"])

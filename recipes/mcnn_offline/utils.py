@@ -133,8 +133,9 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
         if cells is not None and (not isinstance(cells, (list, tuple)) or bad_cell):
             raise ValueError(f"Config key 'network.num_cells' must be a list of positive integers, got {cells!r}.")
         norm = _get(cfg, "network.input_norm")
-        if norm is not None and norm not in INPUT_NORMS:
-            raise ValueError(f"Config key 'network.input_norm' is {norm!r}; use one of {', '.join(INPUT_NORMS)}.")
+        if norm is not None and norm not in (*INPUT_NORMS, "auto"):
+            raise ValueError(f"Config key 'network.input_norm' is {norm!r}; use one of {', '.join(INPUT_NORMS)} "
+                             "or 'auto' (chosen by held-out action error).")
     _validate_backbone(cfg, method)
     if method in SELECTED_METHODS and cfg.get("select") is not None:
         mode = _get(cfg, "select.mode")
@@ -510,7 +511,13 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
 
     Returns:
         ``(policy, loss_module_or_None, bank_or_None)``.
+
+    Raises:
+        ValueError: for ``network.input_norm=auto`` not yet resolved (:func:`resolve_input_norm` picks it).
     """
+    if (cfg.get("network") or {}).get("input_norm") == "auto" and method in TRAINED_METHODS and method != "mcnn":
+        raise ValueError("make_policy: network.input_norm is 'auto'; call resolve_input_norm(ds, cfg, seed) first "
+                         "(train.py does), or set a normalization: " + ", ".join(INPUT_NORMS) + ".")
     if method not in METHODS:
         raise ValueError(f"Unknown method {method!r}; known: {METHODS}.")
     obs, act = ds.obs, ds.act
@@ -527,7 +534,7 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
     cells = list(net.get("num_cells", [256, 256]))
     if method in ("mlp_bc", "mlp_bc_oversample", "mcnn_interp"):
         # mcnn_interp trains this MLP-BC network as a full policy; the memories join after selection (make_variant)
-        loc, scale, clip = input_normalization(obs, net.get("input_norm", "isotropic"))
+        loc, scale, clip = input_normalization(obs, net.get("input_norm", "none"))
         actor = MLPBCActor(loc, scale, act.shape[-1], action_low=low, action_high=high, num_cells=cells,
                            input_clip=clip)
         return actor, BCLoss(actor, loss_function="mse"), None
@@ -1093,6 +1100,56 @@ def parse_candidate(key: str) -> dict[str, float]:
     return {"k": int(out["k"]), "lamda": float(out["lamda"]), **({"step": int(out["step"])} if "step" in out else {})}
 
 
+#: The normalizations ``network.input_norm=auto`` chooses among.
+AUTO_INPUT_NORMS: tuple[str, ...] = ("none", "isotropic", "zscore")
+
+
+def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
+                       run_dir: Path | None = None) -> tuple[dict, dict | None]:
+    """``network.input_norm=auto``: the normalization whose MLP-BC has the lowest held-out action error.
+
+    Each of :data:`AUTO_INPUT_NORMS` trains MLP-BC on the leave-episodes-out folds of :func:`holdout_table`
+    (``select.folds``, the run's steps and settings) and is scored by its mean squared action error on the held-out
+    episodes after the last step; no rollout is run and no evaluation or validation seed is read. Measured on
+    door-expert 10 demos and pointmaze-umaze 10k, this error ranks the normalizations as validation rollouts do
+    (``benchmarks/input_norm_holdout.py``, ``docs/method.md``). Any other value, and a method whose network does
+    not read ``network.input_norm`` (``nn1``, ``vinn``, ``mcnn``), is returned unchanged.
+
+    Returns:
+        ``(cfg with the chosen network.input_norm, record)``; ``record`` (``None`` unless auto) holds the
+        choice and every candidate's error, and is cached in ``run_dir/input_norm.json`` so a resumed run
+        does not train the folds again.
+    """
+    if cfg["network"].get("input_norm") != "auto" or cfg["method"] not in TRAINED_METHODS or cfg["method"] == "mcnn":
+        return dict(cfg), None  # (1-NN and VINN train nothing; the paper setting z-scores with its bank)
+    cache = run_dir / "input_norm.json" if run_dir is not None else None
+    if cache is not None and cache.exists():
+        record = json.loads(cache.read_text())
+        if record.get("seed") == seed and record.get("candidates") == list(AUTO_INPUT_NORMS):
+            logger.info("network.input_norm=auto: %s (cached in %s)", record["chosen"], cache)
+            return _with_input_norm(cfg, record["chosen"]), record
+    errors = {}
+    for norm in AUTO_INPUT_NORMS:
+        table = holdout_table(ds, _with_input_norm(cfg, norm), seed, method="mlp_bc")
+        last = max(parse_candidate(c)["step"] for c in table)
+        errors[norm] = table[candidate_key(1, NETWORK_ONLY, last)]
+    chosen = min(AUTO_INPUT_NORMS, key=lambda n: (errors[n], AUTO_INPUT_NORMS.index(n)))
+    record = {"chosen": chosen, "heldout_mse": errors, "seed": seed, "candidates": list(AUTO_INPUT_NORMS),
+              "folds": int(cfg["select"]["folds"])}
+    logger.info("network.input_norm=auto: %s (held-out action error %s)", chosen,
+                ", ".join(f"{n} {e:.4f}" for n, e in errors.items()))
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(record, indent=2))
+    return _with_input_norm(cfg, chosen), record
+
+
+def _with_input_norm(cfg: Mapping[str, Any], norm: str) -> dict:
+    out = dict(cfg)
+    out["network"] = {**cfg["network"], "input_norm": norm}
+    return out
+
+
 def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False,
                   method: str = "mlp_bc") -> dict[str, float]:
     """Held-out action error of every (k, lambda, step) candidate, from leave-episodes-out folds.
@@ -1230,7 +1287,7 @@ def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed:
     mem = cfg["memory"]
     spec = _backbone_spec(low, high)
     obs, act = ds.obs, _bounded_actions(ds, low, high)
-    norm = cfg["network"].get("input_norm", "isotropic")
+    norm = cfg["network"].get("input_norm", "none")
     if method in DIFFUSION_METHODS:
         from torchrl_mcnn.modules.diffusion import (
             DiffusionPolicyActor,

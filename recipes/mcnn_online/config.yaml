@@ -27,7 +27,7 @@ memory:                   # the MCNN actor's memories (the offline recipe's pape
 
 network:                  # the actor's network (MCNN and MLP actors: the same MLP)
   num_cells: [256, 256]
-  input_norm: isotropic   # mlp / mlp_tanh actors' input (the MCNN actor z-scores with its bank, as offline)
+  input_norm: none        # mlp / mlp_tanh actors' input (the MCNN actor z-scores with its bank, as offline)
 
 critic:
   num_cells: [256, 256]
