@@ -34,10 +34,8 @@ def _cfg(tmp_path, **over):
     return cfg
 
 
-@pytest.mark.parametrize("mode", ["rollout", "holdout"])
-def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatch):
-    cfg = _cfg(tmp_path, method="mcnn_interp")
-    cfg["select"]["mode"] = mode
+def _spy_eval_seeds(monkeypatch) -> list[int]:
+    """The episode seeds every ``utils.run_eval`` call of the test runs (filled as they run)."""
     seen_seeds = []
     real_run_eval = utils.run_eval
 
@@ -46,6 +44,14 @@ def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatc
         return real_run_eval(policy, ds, episodes, seed, env=env, diagnostics=diagnostics)
 
     monkeypatch.setattr(utils, "run_eval", spy)
+    return seen_seeds
+
+
+@pytest.mark.parametrize("mode", ["rollout", "holdout"])
+def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatch):
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"]["mode"] = mode
+    seen_seeds = _spy_eval_seeds(monkeypatch)
     final = train.run(cfg)
     sel = final["selection"]
     assert sel["select"] == mode and set(sel["chosen"]) == {"step", "k", "lamda"}
@@ -179,14 +185,7 @@ def test_input_norm_auto_picks_the_lowest_heldout_error_and_never_rolls_out(data
     cfg["network"]["input_norm"] = "auto"
     cfg["select"]["early_stop"] = False  # (rollout early stopping would read validation seeds of its own)
     utils.validate_config(cfg)  # "auto" is a valid setting
-    seen_seeds = []
-    real_run_eval = utils.run_eval
-
-    def spy(policy, ds, episodes, seed, env=None, diagnostics=True):
-        seen_seeds.append(seed)
-        return real_run_eval(policy, ds, episodes, seed, env=env, diagnostics=diagnostics)
-
-    monkeypatch.setattr(utils, "run_eval", spy)
+    seen_seeds = _spy_eval_seeds(monkeypatch)
     final = train.run(cfg)
     record = final["input_norm_selection"]
     assert set(record["heldout_mse"]) == set(utils.AUTO_INPUT_NORMS)
