@@ -463,7 +463,8 @@ def _fmt(x, nd=1):
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC", "mcnn": "MCNN+MLP (paper setting)",
+METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input)",
+                "mlp_bc_none": "MLP-BC (input none: the default now; `--grid norms`)", "mcnn": "MCNN+MLP (paper setting)",
                 "mcnn_interp": "MCNN-interp (variant)", "mlp_bc_oversample": "MLP-BC oversampled",
                 "mlp_bc_es": "MLP-BC, early-stopped", "mcnn_interp_es": "MCNN-interp, early-stopped network"}
 PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
@@ -602,6 +603,10 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
     cells, by = _group(main)
+    norms_none: dict = {}  # MLP-BC with the recipe's input normalization now (the norms grid), beside the old rows
+    for r in rows:
+        if r["grid"] == "norms" and r.get("input_norm") == "none":
+            norms_none.setdefault(json.dumps(r["cell"], sort_keys=True), []).append(r)
     planned = [json.dumps(c, sort_keys=True) for c in _cells("main", False)]
     complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
                 and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
@@ -616,8 +621,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for c in cells:
         cell = json.loads(c)
         task, size = _cell_name(cell)
-        for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"):
-            rs = by.get((c, m))
+        for m in ("mcnn", "mlp_bc", "mlp_bc_none", "nn1", "vinn", "mcnn_interp"):
+            rs = by.get((c, m)) if m != "mlp_bc_none" else norms_none.get(c)
             if not rs:
                 continue
             s = _stats(rs)

@@ -34,7 +34,7 @@ def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
     same = [r for r in main if r["method"] == "mlp_bc" and r["cell"] == {"task": "door-expert", "num_episodes": 5}]
     assert same
     scores = np.concatenate([r["normalized_per_episode"] for r in same])
-    line = next(x for x in text.splitlines() if x.startswith("| door-expert | 5 demos | MLP-BC |"))
+    line = next(x for x in text.splitlines() if x.startswith("| door-expert | 5 demos | MLP-BC (z-scored input) |"))
     mean, se = map(float, re.search(r"\| ([-\d.]+) ± ([-\d.]+) \|", line).groups())
     assert mean == pytest.approx(scores.mean(), abs=0.051)
     assert se == pytest.approx(scores.std(ddof=1) / math.sqrt(scores.size), abs=0.051)
