@@ -793,7 +793,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
                 continue
             n += 1
             # every baseline of the cell, MLP-BC at each input normalization measured (its strongest counts)
-            base_keys = [b for b in (*required, "mlp_bc_z", *norm_keys) if (c, b) in results]
+            base_keys = [b for b in (*required, "mlp_bc_es_holdout", "mlp_bc_z", *norm_keys) if (c, b) in results]
             best_b = max(base_keys, key=lambda b: results[(c, b)][0]["mean"])
             diff, se = _paired(results[(c, m)][1], results[(c, best_b)][1])
             if results[(c, m)][0]["mean"] >= results[(c, best_b)][0]["mean"] - TOL:
@@ -805,7 +805,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
                    > _paired(results[(c, m)][1], results[(c, b)][1])[1] for b in base_keys):
                 above += 1
         lines.append(f"- Variant ({mode} selection) >= max(1-NN, VINN, MLP-BC at each input normalization measured, "
-                     f"early-stopped MLP-BC) in **{at_least} of {n}** cells (target: every cell); above all of them by "
+                     f"MLP-BC early-stopped by rollout and by holdout) in **{at_least} of {n}** cells (target: every cell); above all of them by "
                      f"more than one paired standard error in **{above}** (target: at least 3)."
                      + (f" Misses: {'; '.join(misses)}." if misses else ""))
     dh = json.dumps({"task": "door-human", "num_episodes": None}, sort_keys=True)
