@@ -1111,7 +1111,7 @@ def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
     Each of :data:`AUTO_INPUT_NORMS` trains MLP-BC on the leave-episodes-out folds of :func:`holdout_table`
     (``select.folds``, the run's steps and settings) and is scored by its mean squared action error on the held-out
     episodes after the last step; no rollout is run and no evaluation or validation seed is read. Measured on
-    door-expert 10 demos and pointmaze-umaze 10k, this error ranks the normalizations as validation rollouts do
+    door-expert 10, pen-expert 10 and pointmaze-umaze 10k, this error ranks the normalizations as validation rollouts do
     (``benchmarks/input_norm_holdout.py``, ``docs/method.md``). Any other value, and a method whose network does
     not read ``network.input_norm`` (``nn1``, ``vinn``, ``mcnn``), is returned unchanged.
 
