@@ -464,7 +464,8 @@ def _fmt(x, nd=1):
 
 
 METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input)",
-                "mlp_bc_none": "MLP-BC (input none: the default now; `--grid norms`)", "mcnn": "MCNN+MLP (paper setting)",
+                "mlp_bc_default": "MLP-BC (input {norm}: the recipe's default; `--grid norms`)",
+                "mcnn": "MCNN+MLP (paper setting)",
                 "mcnn_interp": "MCNN-interp (variant)", "mlp_bc_oversample": "MLP-BC oversampled",
                 "mlp_bc_es": "MLP-BC, early-stopped", "mcnn_interp_es": "MCNN-interp, early-stopped network"}
 PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
@@ -517,14 +518,14 @@ def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
 PEER_ROW_LABEL = {
     "d3rlpy": "d3rlpy 2.8.1 BC (the peer)",
     "plain": "ours, input none, bare loop (numpy indices, F.mse_loss)",
-    "none": "ours, input none (BCLoss + replay buffer; the recipe's default)",
-    "isotropic": "ours, input isotropic (the recipe's default before 2026-12-15)",
+    "none": "ours, input none (BCLoss + replay buffer)",
+    "isotropic": "ours, input isotropic",
     "zscore": "ours, input zscore",
     "zscore_clip": "ours, input zscore_clip",
 }
 
 
-def _peer_section(path: Path) -> list[str]:
+def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
     """MLP-BC against d3rlpy's BC on validation seeds (``benchmarks/peer_bc.py``): mean and SE over training seeds."""
     if not path.exists():
         return []
@@ -547,7 +548,8 @@ def _peer_section(path: Path) -> list[str]:
             if not vals:
                 continue
             se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
-            lines.append(f"| {task} | {size} | {PEER_ROW_LABEL[name]} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
+            label = PEER_ROW_LABEL[name] + (" (the recipe's default)" if name == default_norm else "")
+            lines.append(f"| {task} | {size} | {label} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
                          f"{len(vals)} | {', '.join(_fmt(v) for v in vals)} |")
     lines.append("")
     sources: dict = {}
@@ -603,10 +605,11 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
     cells, by = _group(main)
-    norms_none: dict = {}  # MLP-BC with the recipe's input normalization now (the norms grid), beside the old rows
+    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
+    norms_default: dict = {}  # MLP-BC at the recipe's input normalization (the norms grid), beside the old rows
     for r in rows:
-        if r["grid"] == "norms" and r.get("input_norm") == "none":
-            norms_none.setdefault(json.dumps(r["cell"], sort_keys=True), []).append(r)
+        if r["grid"] == "norms" and r.get("input_norm") == default_norm:
+            norms_default.setdefault(json.dumps(r["cell"], sort_keys=True), []).append(r)
     planned = [json.dumps(c, sort_keys=True) for c in _cells("main", False)]
     complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
                 and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
@@ -621,8 +624,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for c in cells:
         cell = json.loads(c)
         task, size = _cell_name(cell)
-        for m in ("mcnn", "mlp_bc", "mlp_bc_none", "nn1", "vinn", "mcnn_interp"):
-            rs = by.get((c, m)) if m != "mlp_bc_none" else norms_none.get(c)
+        for m in ("mcnn", "mlp_bc", "mlp_bc_default", "nn1", "vinn", "mcnn_interp"):
+            rs = by.get((c, m)) if m != "mlp_bc_default" else norms_default.get(c)
             if not rs:
                 continue
             s = _stats(rs)
@@ -630,18 +633,17 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             seeds = ", ".join(_fmt(x) for x in s["per_seed"]) if len(s["per_seed"]) > 1 else "–"
             lam = f" (lambda {', '.join(map(str, s['lamda']))})" if s["lamda"] else ""
             lines.append(
-                f"| {task} | {size} | {METHOD_LABEL[m]}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
+                f"| {task} | {size} | {METHOD_LABEL[m].format(norm=default_norm)}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
                 f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
-    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
     # one section per network input normalization the select grid ran with, the recipe's default first
     for norm in sorted({r.get("input_norm", "isotropic") for r in sel_rows}, key=lambda n: (n != default_norm, n)):
         lines += _select_section([r for r in sel_rows if r.get("input_norm", "isotropic") == norm], by,
                                  [r for r in rows if r["grid"] == "norms"], default=norm == default_norm)
-    lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl")
+    lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl", default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
@@ -736,9 +738,10 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         ")" if default else f"; network input {own_norm}, not the recipe's default)")
     lines = [title, "",
-             "Command: `python recipes/benchmark.py --grid select --workers 2` (one job per cell, its 3 training seeds "
-             "pooled). Per seed, MLP-BC is trained with the recipe's default input normalization "
-             f"(`network.input_norm={first.get('input_norm')}`) and a snapshot every {first.get('select_interval')} steps. "
+             f"Command: `python recipes/benchmark.py --grid select --input-norm {own_norm} --workers 2` (one job per cell, "
+             "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
+             f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
+             f"{first.get('select_interval')} steps. "
              "The variant is that network with every dataset point as a memory, searched in z-scored space, and the "
              "k-nearest-memory term (k in {1, 10}: `a_m = sum softmax(-d) a_i`, `w = sum softmax(-d) exp(-lambda d_i)`; "
              f"lambda in {INTERP_LAMBDAS}). **Rollout selection**: the snapshot with the best validation score "
@@ -1010,12 +1013,14 @@ def _prebuild(jobs) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The runner's command line (``main`` parses it; tests build jobs from it)."""
+    from torchrl_mcnn.modules.normalization import INPUT_NORMS
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--grid", choices=["main", "ablations", "early_stop", "select", "norms", "backbones", "all"],
                    default="main")
-    p.add_argument("--norms", nargs="+", default=["none"], choices=["none", "zscore", "zscore_clip", "isotropic"],
+    p.add_argument("--norms", nargs="+", default=["none"], choices=INPUT_NORMS,
                    help="norms grid: the MLP-BC input normalizations to run")
-    p.add_argument("--input-norm", default=None, choices=["none", "zscore", "zscore_clip", "isotropic"],
+    p.add_argument("--input-norm", default=None, choices=INPUT_NORMS,
                    help="select grid: the network's input normalization (default: the recipe's network.input_norm)")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")

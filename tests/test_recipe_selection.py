@@ -225,3 +225,17 @@ def test_make_policy_refuses_an_unresolved_auto(datasets_path, tmp_path):
     ds = utils.make_dataset(cfg)
     with pytest.raises(ValueError, match="call resolve_input_norm"):
         utils.make_policy("mlp_bc", ds, cfg, seed=0)
+
+
+def test_input_norm_auto_cache_is_not_reused_for_another_config(datasets_path, tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["network"]["input_norm"] = "auto"
+    run_dir = tmp_path / "run"
+    ds = utils.make_dataset(cfg)
+    _, record = utils.resolve_input_norm(ds, cfg, 0, run_dir=run_dir)
+    other = {**cfg, "num_episodes": 3}  # other data in the same folder: the cached choice is stale
+    calls = []
+    real = utils.holdout_table
+    monkeypatch.setattr(utils, "holdout_table", lambda *a, **k: calls.append(1) or real(*a, **k))
+    utils.resolve_input_norm(utils.make_dataset(other), other, 0, run_dir=run_dir)
+    assert len(calls) == len(utils.AUTO_INPUT_NORMS)  # chosen again

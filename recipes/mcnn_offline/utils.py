@@ -515,7 +515,7 @@ def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
     Raises:
         ValueError: for ``network.input_norm=auto`` not yet resolved (:func:`resolve_input_norm` picks it).
     """
-    if (cfg.get("network") or {}).get("input_norm") == "auto" and method in TRAINED_METHODS and method != "mcnn":
+    if (cfg.get("network") or {}).get("input_norm") == "auto" and reads_input_norm(method):
         raise ValueError("make_policy: network.input_norm is 'auto'; call resolve_input_norm(ds, cfg, seed) first "
                          "(train.py does), or set a normalization: " + ", ".join(INPUT_NORMS) + ".")
     if method not in METHODS:
@@ -1104,6 +1104,12 @@ def parse_candidate(key: str) -> dict[str, float]:
 AUTO_INPUT_NORMS: tuple[str, ...] = ("none", "isotropic", "zscore")
 
 
+def reads_input_norm(method: str) -> bool:
+    """Whether ``method``'s network reads ``network.input_norm`` (1-NN and VINN train nothing; the paper setting
+    z-scores with its bank)."""
+    return method in TRAINED_METHODS and method != "mcnn"
+
+
 def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
                        run_dir: Path | None = None) -> tuple[dict, dict | None]:
     """``network.input_norm=auto``: the normalization whose MLP-BC has the lowest held-out action error.
@@ -1118,14 +1124,16 @@ def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
     Returns:
         ``(cfg with the chosen network.input_norm, record)``; ``record`` (``None`` unless auto) holds the
         choice and every candidate's error, and is cached in ``run_dir/input_norm.json`` so a resumed run
-        does not train the folds again.
+        does not train the folds again. The cache is used only for the config that wrote it (the same
+        :func:`config_differences` rule as a checkpoint); any other config chooses again.
     """
-    if cfg["network"].get("input_norm") != "auto" or cfg["method"] not in TRAINED_METHODS or cfg["method"] == "mcnn":
-        return dict(cfg), None  # (1-NN and VINN train nothing; the paper setting z-scores with its bank)
+    if cfg["network"].get("input_norm") != "auto" or not reads_input_norm(cfg["method"]):
+        return dict(cfg), None
     cache = run_dir / "input_norm.json" if run_dir is not None else None
     if cache is not None and cache.exists():
         record = json.loads(cache.read_text())
-        if record.get("seed") == seed and record.get("candidates") == list(AUTO_INPUT_NORMS):
+        if (record.get("seed") == seed and record.get("candidates") == list(AUTO_INPUT_NORMS)
+                and isinstance(record.get("config"), dict) and not config_differences(record["config"], cfg)):
             logger.info("network.input_norm=auto: %s (cached in %s)", record["chosen"], cache)
             return _with_input_norm(cfg, record["chosen"]), record
     errors = {}
@@ -1135,7 +1143,7 @@ def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
         errors[norm] = table[candidate_key(1, NETWORK_ONLY, last)]
     chosen = min(AUTO_INPUT_NORMS, key=lambda n: (errors[n], AUTO_INPUT_NORMS.index(n)))
     record = {"chosen": chosen, "heldout_mse": errors, "seed": seed, "candidates": list(AUTO_INPUT_NORMS),
-              "folds": int(cfg["select"]["folds"])}
+              "folds": int(cfg["select"]["folds"]), "config": dict(cfg)}
     logger.info("network.input_norm=auto: %s (held-out action error %s)", chosen,
                 ", ".join(f"{n} {e:.4f}" for n, e in errors.items()))
     if cache is not None:
