@@ -54,6 +54,7 @@ log = logging.getLogger("benchmark")
 
 EVAL_SEED = 10_000  # eval episodes: EVAL_SEED, EVAL_SEED + 1, ...
 VAL_SEED = 50_000  # validation episodes (for choosing the variant's lambda), disjoint from eval
+VAL_SEED_STRIDE = 1_000  # select grid, per-seed scheme: training seed s validates on VAL_SEED + s * stride, ...
 INTERP_LAMBDAS = [0.0, 0.3, 1.0, 3.0, 10.0, 1e9]  # 0: 1-NN exactly; 1e9: MLP-BC (except at exact data points)
 
 ADROIT_SIZES = [5, 10, 25, 100]
@@ -148,6 +149,10 @@ def _custom_cells(args) -> list[dict] | None:
     return cells
 
 
+# key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
+_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key")
+
+
 def _jobs(args) -> list[dict]:
     jobs = []
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
@@ -163,7 +168,8 @@ def _jobs(args) -> list[dict]:
                 # keys made before the input normalization joined them were all isotropic: those stay valid
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
                                  episodes=episodes, overrides={}, select_interval=args.select_interval,
-                                 input_norm=None if norm == "isotropic" else norm))
+                                 input_norm=None if norm == "isotropic" else norm,
+                                 val_scheme=None if args.val_seeds == "shared" else args.val_seeds))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
@@ -194,13 +200,15 @@ def _jobs(args) -> list[dict]:
     for j in jobs:
         j["steps"] = j.get("steps", args.steps)
         j["val_episodes"] = args.val_episodes
+        if j.get("val_scheme"):  # keys made before the scheme joined them (all 10 validation episodes) stay valid
+            j["val_episodes_key"] = args.val_episodes
         # overrides equal to the default config are dropped, so the paper setting that several ablation
         # tables share is trained once and reported in each of them
         # (a norms-grid job keeps its normalization explicit, so its key does not change with the default)
         j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v or j["grid"] == "norms"}
         j["key"] = json.dumps(
-            {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps", "input_norm")
-             if k != "input_norm" or j.get(k) is not None}, sort_keys=True
+            {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps", *_OPTIONAL_KEYS)
+             if k not in _OPTIONAL_KEYS or j.get(k) is not None}, sort_keys=True
         )
         alias = (j.get("table"), j.get("label"))
         if j["key"] in unique:
@@ -252,6 +260,22 @@ def _select_cfg(job: dict) -> dict:
     return cfg
 
 
+def _val_seed(job: dict, seed: int) -> int:
+    """The first validation episode seed of training seed ``seed`` in a select job.
+
+    ``shared`` (the keys made before the scheme joined them): every training seed validates on the same episodes,
+    so a candidate that does not use the network (lambda = 0) is scored on the same episodes three times and the
+    pooled evidence holds only ``val_episodes`` distinct episodes. ``per_seed``: seed s validates on
+    ``VAL_SEED + s * VAL_SEED_STRIDE, ...``, so the pooled evidence holds ``seeds * val_episodes`` distinct episodes.
+    """
+    if (job.get("val_scheme") or "shared") == "shared":
+        return VAL_SEED
+    if job["val_episodes"] > VAL_SEED_STRIDE:
+        raise SystemExit(f"--val-episodes {job['val_episodes']} > {VAL_SEED_STRIDE}: the seeds' validation episodes "
+                         "would overlap; pass fewer validation episodes or --val-seeds shared")
+    return VAL_SEED + int(seed) * VAL_SEED_STRIDE
+
+
 def run_select_cell(job: dict) -> list[dict]:
     """The ``select`` grid: one cell, every seed; k, lambda (and the step) chosen once per cell from pooled evidence.
 
@@ -274,6 +298,7 @@ def run_select_cell(job: dict) -> list[dict]:
     for seed in job["seeds"]:
         t0 = time.perf_counter()
         cfg["seed"] = seed
+        cfg["select"]["val_seed"] = _val_seed(job, seed)
         policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=seed)
         rb = utils.make_replay_buffer(ds, cfg, "mlp_bc", seed=seed)
         snaps, val = utils.Snapshots(None), {}
@@ -309,7 +334,9 @@ def run_select_cell(job: dict) -> list[dict]:
         policy, snaps = d["policy"], d["snaps"]
         base = {"grid": job["grid"], "cell": job["cell"], "seed": seed, "episodes": job["episodes"], "steps": job["steps"],
                 "n_train": int(ds.obs.shape[0]), "n_episodes_data": ds.num_episodes,
-                "input_norm": cfg["network"]["input_norm"], "select_interval": int(cfg["select"]["interval"])}
+                "input_norm": cfg["network"]["input_norm"], "select_interval": int(cfg["select"]["interval"]),
+                "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
+                "val_episodes": job["val_episodes"]}
 
         def emit(method, actor, base=base, seed=seed, d=d, t1=t1, **extra):
             r, diag = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
@@ -640,8 +667,13 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
     # one section per network input normalization the select grid ran with, the recipe's default first
-    for norm in sorted({r.get("input_norm", "isotropic") for r in sel_rows}, key=lambda n: (n != default_norm, n)):
-        lines += _select_section([r for r in sel_rows if r.get("input_norm", "isotropic") == norm], by,
+    # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
+    def sel_group(r):
+        return r.get("input_norm", "isotropic"), r.get("val_scheme", "shared")
+
+    for norm, scheme in sorted({sel_group(r) for r in sel_rows},
+                               key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[0])):
+        lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme)], by,
                                  [r for r in rows if r["grid"] == "norms"], default=norm == default_norm)
     lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl", default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
@@ -735,17 +767,26 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
+    scheme = first.get("val_scheme", "shared")
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
-        ")" if default else f"; network input {own_norm}, not the recipe's default)")
+        "" if default else f"; network input {own_norm}, not the recipe's default") + (
+        "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + ")"
+    if scheme == "per_seed":
+        val_text = (f"validation seeds of training seed s from {VAL_SEED} + {VAL_SEED_STRIDE} s, so the pooled evidence "
+                    "holds distinct episodes for every seed")
+    else:
+        val_text = (f"validation seeds from {VAL_SEED} for every training seed, so a candidate that does not use the "
+                    "network (lambda 0) is pooled over the same episodes three times; the per-seed scheme fixes this")
     lines = [title, "",
-             f"Command: `python recipes/benchmark.py --grid select --input-norm {own_norm} --workers 2` (one job per cell, "
+             f"Command: `python recipes/benchmark.py --grid select --input-norm {own_norm} --val-seeds {scheme} "
+             f"--val-episodes {first.get('val_episodes', 10)} --workers 2` (one job per cell, "
              "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
              f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
              f"{first.get('select_interval')} steps. "
              "The variant is that network with every dataset point as a memory, searched in z-scored space, and the "
              "k-nearest-memory term (k in {1, 10}: `a_m = sum softmax(-d) a_i`, `w = sum softmax(-d) exp(-lambda d_i)`; "
              f"lambda in {INTERP_LAMBDAS}). **Rollout selection**: the snapshot with the best validation score "
-             f"(validation seeds from {VAL_SEED}), then the (k, lambda) with the best validation score pooled over the 3 "
+             f"({val_text}), then the (k, lambda) with the best validation score pooled over the 3 "
              "seeds. **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
              "step) scored by its held-out action error, pooled over folds and seeds. One choice per cell and mode; each "
              f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
@@ -1036,6 +1077,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-episodes", type=int, default=20,
                    help="validation episodes per candidate (select grid: per seed, pooled over the seeds)")
     p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
+    p.add_argument("--val-seeds", default="per_seed", choices=["per_seed", "shared"],
+                   help="select grid: each training seed validates on its own episode seeds (per_seed) or all on "
+                        f"the same ones from {VAL_SEED} (shared, the grid's first rows)")
     p.add_argument("--ablation-seeds", type=int, default=2)
     p.add_argument("--ablation-episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)
