@@ -15,6 +15,9 @@ Rows (``--rows``):
 
 Every row is scored on validation seeds (``--val-seed``, default 50000), never on the evaluation seeds of
 ``docs/results.md`` (10000, ...), so a default chosen from these figures is not tuned on the numbers we report.
+``--eval-seeds`` instead scores on the evaluation seeds (100 episodes from 10000, as every grid row): a baseline
+row for the report, run after the defaults were fixed; its rows carry ``"seeds_kind": "eval"`` and no default is
+chosen from them.
 Rows go to ``benchmarks/results/peer_bc.jsonl`` (one JSON object per line; finished rows are skipped on a rerun).
 """
 
@@ -33,6 +36,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 OURS = ("none", "isotropic", "zscore", "zscore_clip")
+EVAL_SEED, EVAL_EPISODES = 10_000, 100  # recipes/benchmark.py's eval seeds and Adroit episodes
 
 
 def train_d3rlpy(obs, act, episode, seed: int, steps: int):
@@ -121,18 +125,25 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=10_000)
     p.add_argument("--episodes", type=int, default=50, help="validation episodes per policy")
     p.add_argument("--val-seed", type=int, default=50_000)
+    p.add_argument("--eval-seeds", action="store_true",
+                   help=f"score on the evaluation seeds ({EVAL_SEED}..., {EVAL_EPISODES} episodes) instead: report "
+                        "rows only, never a basis for a default")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "peer_bc.jsonl")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args(argv)
     if args.num_episodes is None and args.num_steps is None:
         args.num_episodes = 10
     if args.val_seed < 50_000:
-        raise SystemExit("peer_bc: --val-seed must be >= 50000 (validation seeds); the eval seeds are never used here")
+        raise SystemExit("peer_bc: --val-seed must be >= 50000 (validation seeds); for the eval seeds pass --eval-seeds")
+    kind = "eval" if args.eval_seeds else "validation"
+    if args.eval_seeds:
+        args.val_seed, args.episodes = EVAL_SEED, EVAL_EPISODES
     os.environ.setdefault("MINARI_DATASETS_PATH", str(ROOT / "data_cache" / "minari"))
     torch.set_num_threads(1)
     rows = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()] if args.out.exists() else []
     cell = [r for r in rows if r["task"] == args.task and r["num_episodes"] == args.num_episodes
-            and r.get("num_steps") == args.num_steps and r["steps"] == args.steps and r["eps"] == args.episodes and r["val_seed"] == args.val_seed]
+            and r.get("num_steps") == args.num_steps and r["steps"] == args.steps and r["eps"] == args.episodes and r["val_seed"] == args.val_seed
+            and r.get("seeds_kind", "validation") == kind]
     if not args.summary_only:
         from torchrl_mcnn.data import load_minari_tensordict
         from torchrl_mcnn.data.loading import load_minari_dataset
@@ -166,7 +177,7 @@ def main(argv=None) -> None:
                 result = evaluate(actor, task, episodes=args.episodes, seed=args.val_seed, env=env, **refs)
                 row = {"task": args.task, "num_episodes": args.num_episodes, "num_steps": args.num_steps, "row": name,
                        "seed": seed,
-                       "steps": args.steps, "eps": args.episodes, "val_seed": args.val_seed,
+                       "steps": args.steps, "eps": args.episodes, "val_seed": args.val_seed, "seeds_kind": kind,
                        "score": float(result.normalized_mean), "success_rate": result.success_rate, "train_s": train_s}
                 cell.append(row)
                 args.out.parent.mkdir(parents=True, exist_ok=True)

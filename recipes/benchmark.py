@@ -556,7 +556,9 @@ def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
     """MLP-BC against d3rlpy's BC on validation seeds (``benchmarks/peer_bc.py``): mean and SE over training seeds."""
     if not path.exists():
         return []
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    every = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in every if r.get("seeds_kind", "validation") == "validation"]
+    eval_rows = [r for r in every if r.get("seeds_kind") == "eval"]
     if not rows:
         return []
     lines = ["## MLP-BC against the peer's BC (validation seeds)", "",
@@ -566,19 +568,30 @@ def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
              f"{rows[0]['val_seed']}, {rows[0]['eps']} episodes per training seed), never the eval seeds. "
              "`±` is the standard error over training seeds.", "",
              "| task | data | row | score ± se | training seeds | per-seed means |", "|---|---|---|---|---|---|"]
-    cells = sorted({(r["task"], r["num_episodes"], r.get("num_steps")) for r in rows}, key=str)
-    for task, n, n_steps in cells:
-        size = _cell_name({"task": task, "num_episodes": n, "num_steps": n_steps})[1]
-        for name in PEER_ROW_LABEL:
-            vals = [r["score"] for r in sorted(rows, key=lambda r: r["seed"])
-                    if (r["task"], r["num_episodes"], r.get("num_steps"), r["row"]) == (task, n, n_steps, name)]
-            if not vals:
-                continue
-            se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
-            label = PEER_ROW_LABEL[name] + (" (the recipe's default)" if name == default_norm else "")
-            lines.append(f"| {task} | {size} | {label} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
-                         f"{len(vals)} | {', '.join(_fmt(v) for v in vals)} |")
-    lines.append("")
+    def table(rows):
+        out = []
+        cells = sorted({(r["task"], r["num_episodes"], r.get("num_steps")) for r in rows}, key=str)
+        for task, n, n_steps in cells:
+            size = _cell_name({"task": task, "num_episodes": n, "num_steps": n_steps})[1]
+            for name in PEER_ROW_LABEL:
+                vals = [r["score"] for r in sorted(rows, key=lambda r: r["seed"])
+                        if (r["task"], r["num_episodes"], r.get("num_steps"), r["row"]) == (task, n, n_steps, name)]
+                if not vals:
+                    continue
+                se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
+                label = PEER_ROW_LABEL[name] + (" (the recipe's default)" if name == default_norm else "")
+                out.append(f"| {task} | {size} | {label} | {_fmt(float(np.mean(vals)))} ± {_fmt(se)} | "
+                           f"{len(vals)} | {', '.join(_fmt(v) for v in vals)} |")
+        return out
+
+    lines += [*table(rows), ""]
+    if eval_rows:
+        lines += ["### The same rows on the eval seeds", "",
+                  "Command: the same with `--eval-seeds`: every row scored on the eval seeds of the grids (from "
+                  f"{eval_rows[0]['val_seed']}, {eval_rows[0]['eps']} episodes per training seed), as the issue's "
+                  "peer figure was. Run after the default was fixed; nothing is chosen from these rows.", "",
+                  "| task | data | row | score ± se | training seeds | per-seed means |", "|---|---|---|---|---|---|",
+                  *table(eval_rows), ""]
     sources: dict = {}
     for r in rows:
         if r.get("source"):

@@ -122,9 +122,46 @@ def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows)
 def test_select_jobs_carry_their_network_normalization_in_the_key():
     parse = benchmark.build_parser().parse_args
     cell = ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10"]
-    iso = benchmark._jobs(parse([*cell, "--input-norm", "isotropic"]))[0]
-    none = benchmark._jobs(parse([*cell, "--input-norm", "none"]))[0]
+    iso = benchmark._jobs(parse([*cell, "--input-norm", "isotropic", "--val-seeds", "shared"]))[0]
+    none = benchmark._jobs(parse([*cell, "--input-norm", "none", "--val-seeds", "shared"]))[0]
     assert '"input_norm"' not in iso["key"]  # the keys of the rows cached before (all isotropic) stay valid
     assert '"input_norm": "none"' in none["key"] and none["key"] != iso["key"]
     assert benchmark._select_cfg(iso)["network"]["input_norm"] == "isotropic"
     assert benchmark._select_cfg(none)["network"]["input_norm"] == "none"
+
+
+def test_select_jobs_give_each_training_seed_its_own_validation_episodes():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10", "--val-episodes", "10"]
+    per_seed = benchmark._jobs(parse(cell))[0]  # the default scheme
+    shared = benchmark._jobs(parse([*cell, "--val-seeds", "shared"]))[0]
+    assert '"val_scheme"' not in shared["key"]  # the rows cached before the scheme keep their keys
+    assert '"val_scheme": "per_seed"' in per_seed["key"] and '"val_episodes_key": 10' in per_seed["key"]
+    assert [benchmark._val_seed(shared, s) for s in (0, 1, 2)] == [benchmark.VAL_SEED] * 3
+    firsts = [benchmark._val_seed(per_seed, s) for s in (0, 1, 2)]
+    episodes = [set(range(f, f + per_seed["val_episodes"])) for f in firsts]
+    assert not (episodes[0] & episodes[1]) and not (episodes[1] & episodes[2]) and not (episodes[0] & episodes[2])
+    assert min(firsts) >= benchmark.VAL_SEED  # never the eval seeds
+    other = benchmark._jobs(parse([*cell[:-1], "20"]))[0]
+    assert other["key"] != per_seed["key"]  # another number of validation episodes is another job
+
+
+def test_select_jobs_refuse_validation_episodes_that_would_overlap():
+    job = benchmark._jobs(benchmark.build_parser().parse_args(
+        ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10",
+         "--val-episodes", str(benchmark.VAL_SEED_STRIDE + 1)]))[0]
+    with pytest.raises(SystemExit, match="would overlap"):
+        benchmark._val_seed(job, 1)
+
+
+def test_peer_bc_eval_seed_rows_are_marked_and_kept_apart(tmp_path):
+    out = tmp_path / "peer.jsonl"
+    val = {"task": "door-expert", "num_episodes": 10, "num_steps": None, "row": "none", "seed": 0, "steps": 10000,
+           "eps": 50, "val_seed": 50000, "score": 90.0}
+    ev = {**val, "eps": 100, "val_seed": 10000, "seeds_kind": "eval", "score": 70.0}
+    out.write_text(json.dumps(val) + "\n" + json.dumps(ev) + "\n")
+    lines = benchmark._peer_section(out, "none")
+    text = "\n".join(lines)
+    val_part, eval_part = text.split("on the eval seeds", 1)
+    assert "90.0" in val_part and "70.0" not in val_part
+    assert "70.0" in eval_part
