@@ -552,6 +552,19 @@ PEER_ROW_LABEL = {
 }
 
 
+PEER_CACHE = ROOT / "benchmarks" / "results" / "peer_bc.jsonl"
+
+
+def _peer_eval_scores(path: Path, task: str, num_episodes: int) -> list[float]:
+    """d3rlpy's BC scores on the eval seeds (``peer_bc.py --eval-seeds``), by training seed."""
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r["score"] for r in sorted(rows, key=lambda r: r["seed"])
+            if r.get("seeds_kind") == "eval" and r["row"] == "d3rlpy" and r["task"] == task
+            and r["num_episodes"] == num_episodes and r.get("num_steps") is None]
+
+
 def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
     """MLP-BC against d3rlpy's BC on validation seeds (``benchmarks/peer_bc.py``): mean and SE over training seeds."""
     if not path.exists():
@@ -688,7 +701,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                                key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[0])):
         lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme)], by,
                                  [r for r in rows if r["grid"] == "norms"], default=norm == default_norm)
-    lines += _peer_section(ROOT / "benchmarks" / "results" / "peer_bc.jsonl", default_norm)
+    lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
@@ -836,6 +849,12 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
         v = results[(de10, "mlp_bc")][0]["mean"]
         lines.append(f"- Default MLP-BC (input {own_norm}) at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's d3rlpy BC): "
                      f"{'met' if v >= 103 else 'missed'}.")
+        peer = _peer_eval_scores(PEER_CACHE, "door-expert", 10)
+        if peer:
+            se = float(np.std(peer, ddof=1) / math.sqrt(len(peer))) if len(peer) > 1 else math.nan
+            lines.append(f"  - d3rlpy's BC on the same eval seeds, measured here (`benchmarks/peer_bc.py --eval-seeds`): "
+                         f"{_fmt(float(np.mean(peer)))} ± {_fmt(se)} over {len(peer)} training seeds "
+                         f"({', '.join(_fmt(x) for x in peer)}).")
     if (de10, "mlp_bc_none") in results and own_norm != "none":
         v = results[(de10, "mlp_bc_none")][0]["mean"]
         lines.append(f"- MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos: **{_fmt(v)}** "

@@ -165,3 +165,7 @@ def test_peer_bc_eval_seed_rows_are_marked_and_kept_apart(tmp_path):
     val_part, eval_part = text.split("on the eval seeds", 1)
     assert "90.0" in val_part and "70.0" not in val_part
     assert "70.0" in eval_part
+    assert benchmark._peer_eval_scores(out, "door-expert", 10) == []  # ours, not the peer
+    peer = {**ev, "row": "d3rlpy", "score": 101.0}
+    out.write_text(out.read_text() + json.dumps(peer) + "\n" + json.dumps({**peer, "seeds_kind": "validation"}) + "\n")
+    assert benchmark._peer_eval_scores(out, "door-expert", 10) == [101.0]
