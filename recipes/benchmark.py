@@ -295,10 +295,13 @@ def run_select_cell(job: dict) -> list[dict]:
     cfg = _select_cfg(job)
     ds = _dataset(cfg)
     per_seed = {}
+    given = cfg
     for seed in job["seeds"]:
         t0 = time.perf_counter()
-        cfg["seed"] = seed
-        cfg["select"]["val_seed"] = _val_seed(job, seed)
+        given["seed"] = seed
+        given["select"]["val_seed"] = _val_seed(job, seed)
+        # --input-norm auto: the recipe's choice (MLP-BC's held-out action error), made per seed from its own folds
+        cfg, norm_choice = utils.resolve_input_norm(ds, given, seed)
         policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=seed)
         rb = utils.make_replay_buffer(ds, cfg, "mlp_bc", seed=seed)
         snaps, val = utils.Snapshots(None), {}
@@ -315,7 +318,8 @@ def run_select_cell(job: dict) -> list[dict]:
         variant_val = utils.rollout_variant_table(policy, ds, cfg)
         holdout = utils.holdout_table(ds, cfg, seed)
         per_seed[seed] = dict(policy=policy, snaps=snaps, val=val, es_step=es_step, variant_val=variant_val,
-                              holdout=holdout, history=history, seconds=time.perf_counter() - t0)
+                              holdout=holdout, history=history, seconds=time.perf_counter() - t0,
+                              input_norm=cfg["network"]["input_norm"], norm_choice=norm_choice)
     seeds = job["seeds"]
     pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds])) for c in per_seed[seeds[0]]["variant_val"]}
     rollout_choice = utils.parse_candidate(choose_candidate(pooled_val, higher_is_better=True))
@@ -334,7 +338,9 @@ def run_select_cell(job: dict) -> list[dict]:
         policy, snaps = d["policy"], d["snaps"]
         base = {"grid": job["grid"], "cell": job["cell"], "seed": seed, "episodes": job["episodes"], "steps": job["steps"],
                 "n_train": int(ds.obs.shape[0]), "n_episodes_data": ds.num_episodes,
-                "input_norm": cfg["network"]["input_norm"], "select_interval": int(cfg["select"]["interval"]),
+                "input_norm": given["network"]["input_norm"], "select_interval": int(cfg["select"]["interval"]),
+                **({"input_norm_chosen": d["input_norm"], "input_norm_heldout_mse": d["norm_choice"]["heldout_mse"]}
+                   if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
                 "val_episodes": job["val_episodes"]}
 
@@ -1093,7 +1099,7 @@ def build_parser() -> argparse.ArgumentParser:
                    default="main")
     p.add_argument("--norms", nargs="+", default=["none"], choices=INPUT_NORMS,
                    help="norms grid: the MLP-BC input normalizations to run")
-    p.add_argument("--input-norm", default=None, choices=INPUT_NORMS,
+    p.add_argument("--input-norm", default=None, choices=(*INPUT_NORMS, "auto"),
                    help="select grid: the network's input normalization (default: the recipe's network.input_norm)")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")

@@ -169,3 +169,33 @@ def test_peer_bc_eval_seed_rows_are_marked_and_kept_apart(tmp_path):
     peer = {**ev, "row": "d3rlpy", "score": 101.0}
     out.write_text(out.read_text() + json.dumps(peer) + "\n" + json.dumps({**peer, "seeds_kind": "validation"}) + "\n")
     assert benchmark._peer_eval_scores(out, "door-expert", 10) == [101.0]
+
+
+def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(datasets_path, monkeypatch):
+    import utils
+
+    seen = []
+    real = utils.run_eval
+
+    def spy(policy, ds, episodes, seed, *a, **k):
+        seen.append(seed)
+        return real(policy, ds, episodes, seed, *a, **k)
+
+    monkeypatch.setattr(utils, "run_eval", spy)
+    args = benchmark.build_parser().parse_args(
+        ["--grid", "select", "--tasks", "door-human", "--input-norm", "auto", "--seeds", "0", "1",
+         "--steps", "20", "--select-interval", "10", "--val-episodes", "1"])
+    job = benchmark._jobs(args)[0]
+    job["episodes"] = 1
+    rows = benchmark.run_select_cell(job)
+    assert {r["method"] for r in rows} == set(benchmark.SELECT_LABEL) and len(rows) == 2 * len(benchmark.SELECT_LABEL)
+    for seed in (0, 1):
+        mine = [r for r in rows if r["seed"] == seed]
+        assert {r["val_seed"] for r in mine} == {benchmark.VAL_SEED + seed * benchmark.VAL_SEED_STRIDE}
+        assert {r["input_norm"] for r in mine} == {"auto"}  # the setting; the choice is recorded beside it
+        chosen = mine[0]["input_norm_chosen"]
+        errors = mine[0]["input_norm_heldout_mse"]
+        assert chosen == min(errors, key=errors.get) and set(errors) == set(utils.AUTO_INPUT_NORMS)
+    validation = {s for s in seen if s >= benchmark.VAL_SEED}
+    assert validation == {benchmark.VAL_SEED, benchmark.VAL_SEED + benchmark.VAL_SEED_STRIDE}
+    assert set(seen) - validation == {benchmark.EVAL_SEED}  # the eval seeds only for the rows' scores
