@@ -703,10 +703,16 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     def sel_group(r):
         return r.get("input_norm", "isotropic"), r.get("val_scheme", "shared")
 
+    # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
+    # (one per cell, seed and normalization: they do not depend on the validation scheme)
+    norm_rows = {}
+    for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"]:
+        norm_rows.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
+                             {**r, "input_norm": r.get("input_norm", "isotropic")})
     for norm, scheme in sorted({sel_group(r) for r in sel_rows},
                                key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[0])):
         lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme)], by,
-                                 [r for r in rows if r["grid"] == "norms"], default=norm == default_norm)
+                                 list(norm_rows.values()), default=norm == default_norm)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -823,7 +829,8 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              "step) scored by its held-out action error, pooled over folds and seeds. One choice per cell and mode; each "
              f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
              "main grid's (same data, same eval seeds); MLP-BC rows at other input normalizations are the `norms` grid's "
-             "(`python recipes/benchmark.py --grid norms --norms none`, same seeds and eval seeds).", "",
+             "(`python recipes/benchmark.py --grid norms --norms none`) or the select grid's at that normalization "
+             "(same seeds and eval seeds).", "",
              f"Cells done: **{len(cells)} of {len(planned)}**." + (f" Not run yet: {', '.join(missing)}." if missing else ""),
              "", "| task | data | method | score ± se | per-seed means | success | chosen (k, lambda, step) |",
              "|---|---|---|---|---|---|---|"]
