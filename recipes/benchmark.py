@@ -202,6 +202,7 @@ def _jobs(args) -> list[dict]:
         j["val_episodes"] = args.val_episodes
         if j.get("val_scheme"):  # keys made before the scheme joined them (all 10 validation episodes) stay valid
             j["val_episodes_key"] = args.val_episodes
+            _val_seed(j, max(j["seeds"]))  # overlapping validation episodes fail here, before any job runs
         # overrides equal to the default config are dropped, so the paper setting that several ablation
         # tables share is trained once and reported in each of them
         # (a norms-grid job keeps its normalization explicit, so its key does not change with the default)

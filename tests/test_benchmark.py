@@ -147,11 +147,13 @@ def test_select_jobs_give_each_training_seed_its_own_validation_episodes():
 
 
 def test_select_jobs_refuse_validation_episodes_that_would_overlap():
-    job = benchmark._jobs(benchmark.build_parser().parse_args(
+    args = benchmark.build_parser().parse_args(
         ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10",
-         "--val-episodes", str(benchmark.VAL_SEED_STRIDE + 1)]))[0]
+         "--val-episodes", str(benchmark.VAL_SEED_STRIDE + 1)])
     with pytest.raises(SystemExit, match="would overlap"):
-        benchmark._val_seed(job, 1)
+        benchmark._jobs(args)  # before any job runs
+    args.val_seeds = "shared"  # one set of validation episodes for every seed: nothing can overlap
+    assert benchmark._jobs(args)[0]["val_episodes"] == benchmark.VAL_SEED_STRIDE + 1
 
 
 def test_peer_bc_eval_seed_rows_are_marked_and_kept_apart(tmp_path):
