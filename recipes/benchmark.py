@@ -307,7 +307,7 @@ def run_select_cell(job: dict) -> list[dict]:
         rb = utils.make_replay_buffer(ds, cfg, "mlp_bc", seed=seed)
         snaps, val = utils.Snapshots(None), {}
 
-        def snap(step, policy=policy, snaps=snaps, val=val):
+        def snap(step, policy=policy, snaps=snaps, val=val, cfg=cfg):
             snaps.save(step, policy)
             val[step] = utils.rollout_scores(policy, ds, cfg)
             return {"validation_score": val[step]}

@@ -55,7 +55,8 @@ def row_config(name: str, args) -> dict:
     cfg.pop("hydra")
     cfg.update(task=args.task, num_episodes=args.num_episodes, num_steps=args.num_steps, seed=args.seed,
                progress=False, logger={"backend": "csv", "exp_name": name})
-    cfg["offline"]["steps"] = args.offline_steps
+    cfg["offline"].update(steps=args.offline_steps, objective=args.offline_objective)
+    cfg["network"]["input_norm"] = args.network_input_norm
     cfg["online"].update(frames=args.frames, anneal_frames=args.frames, utd=args.utd)
     cfg["eval"].update(interval=args.eval_interval, episodes=args.eval_episodes, final_episodes=args.eval_episodes)
     cfg["checkpoint"].update(interval=args.eval_interval, offline_interval=500)
@@ -68,20 +69,31 @@ def row_config(name: str, args) -> dict:
             cfg[key] = value
     tag = f"{args.task}-n{args.num_episodes}-s{args.num_steps}-off{args.offline_steps}-f{args.frames}-utd{args.utd:g}"
     tag += f"-e{args.eval_interval}x{args.eval_episodes}"  # one folder per budget: a checkpoint resumes its own row
+    tag += f"-{args.offline_objective}-in{args.network_input_norm}"
     cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
+
+
+#: Budget keys added after the first rows were run, with the values those rows had: the offline phase trained
+#: everything with the online loss, and the MCNN actor's network read the z-scored observation (the MLP actors'
+#: read it unscaled).
+OLD_BUDGET = {"offline_objective": "loss", "network_input_norm": "none (MCNN actor: zscore)"}
 
 
 def budget(args) -> dict:
     return {"task": args.task, "num_episodes": args.num_episodes, "num_steps": args.num_steps, "seed": args.seed,
             "offline_steps": args.offline_steps, "frames": args.frames, "utd": args.utd,
-            "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes}
+            "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes,
+            "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm}
 
 
 def read_cache(path: Path) -> list[dict]:
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    for record in records:
+        record["budget"] = {**OLD_BUDGET, **record["budget"]}
+    return records
 
 
 def run_grid(args) -> None:
@@ -172,6 +184,9 @@ def main(argv=None) -> None:
     p.add_argument("--num-steps", type=int, default=None, help="or the first N transitions (PointMaze)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--offline-steps", type=int, default=2000)
+    p.add_argument("--offline-objective", default="bc", choices=["bc", "loss"],
+                   help="the offline phase: bc (actor by behaviour cloning, critics by the loss) or loss")
+    p.add_argument("--network-input-norm", default="none", help="every actor's network input (recipe network.input_norm)")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)

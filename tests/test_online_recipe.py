@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -66,6 +67,33 @@ def test_each_combination_runs_end_to_end(datasets_path, tmp_path, actor, loss):
     assert saved["normalized_mean"] == pytest.approx(final["normalized_mean"])
     assert saved["seeds"] == [1000]
     assert list((tmp_path / "run").rglob("*.csv"))
+
+
+@pytest.mark.parametrize(("actor", "loss"), [("mcnn", "td3bc"), ("mlp_tanh", "sac"), ("mcnn", "iql")])
+def test_offline_bc_objective_clones_the_demonstrations(datasets_path, tmp_path, actor, loss):
+    """``offline.objective=bc``: the actor's deterministic action moves to the demonstrated one (MSE falls), the
+    critics still take their loss's steps, and SAC's temperature is left alone."""
+    cfg = _cfg(tmp_path, actor=actor, loss=loss)
+    ds = utils.offline.make_dataset(cfg)
+    rb = utils.make_offline_buffer(cfg, ds)
+    env = utils.make_env(ds.task)
+    agent = utils.make_agent(cfg, ds, env.action_spec)
+    env.close()
+    batch = rb.sample(128)
+    with torch.no_grad():
+        before = float(utils.behaviour_cloning_loss(agent.actor, batch, step=1000))
+    critic = {k: v.clone() for k, v in agent.loss.state_dict().items() if "qvalue_network_params" in k}
+    alpha = {k: v.clone() for k, v in agent.loss.state_dict().items() if k.endswith("log_alpha")}
+    for step in range(1, 61):
+        values = utils.update(agent, cfg, batch, step, objective="bc")
+    assert "loss_bc" in values and all(math.isfinite(v) for v in values.values()), values
+    with torch.no_grad():
+        after = float(utils.behaviour_cloning_loss(agent.actor, batch, step=1000))
+    assert after < 0.7 * before, (before, after)
+    state = agent.loss.state_dict()
+    assert critic and any(not torch.equal(state[k], v) for k, v in critic.items())  # the critics were trained
+    for k, v in alpha.items():
+        assert torch.equal(state[k], v), k
 
 
 def _weights(module) -> dict:
@@ -167,6 +195,7 @@ def test_offline_and_online_batches_concatenate(datasets_path, tmp_path):
         (("lamda_schedule", "kind"), "cosine", "'lamda_schedule.kind'"),
         (("optim", "tau"), 0.0, "'optim.tau'"),
         (("critic", "input_norm"), "l2", "'critic.input_norm'"),
+        (("offline", "objective"), "td3", "'offline.objective'"),
         (("network", "num_cells"), [0], "'network.num_cells'"),
         ("device", "tpu", "'device'"),
     ],

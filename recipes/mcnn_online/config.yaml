@@ -27,7 +27,7 @@ memory:                   # the MCNN actor's memories (the offline recipe's pape
 
 network:                  # the actor's network (MCNN and MLP actors: the same MLP)
   num_cells: [256, 256]
-  input_norm: none        # mlp / mlp_tanh actors' input (the MCNN actor z-scores with its bank, as offline)
+  input_norm: none        # every actor's network input (mcnn, mlp, mlp_tanh); the memories are searched z-scored
 
 critic:
   num_cells: [256, 256]
@@ -51,6 +51,8 @@ lamda_schedule:           # MCNN actors: lambda during the online phase (LambdaS
 
 offline:
   steps: 5000             # gradient steps on the offline data before collecting
+  objective: bc           # bc: the actor by behaviour cloning (its deterministic action, MSE), the critics by the
+                          # loss's critic terms; loss: every term of the online loss (TD3+BC / IQL / SAC) from the start
 
 online:
   frames: 20000           # env steps of the online phase

@@ -25,12 +25,14 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.checkpoint import GlobalRNGState
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, AdditiveGaussianModule, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import IQLLoss, SACLoss, SoftUpdate, TD3BCLoss
 
 from torchrl_mcnn import MCNNActor, MLPBCActor
 from torchrl_mcnn.data import load_minari_tensordict
 from torchrl_mcnn.envs.factory import make_env
+from torchrl_mcnn.functional import beta_schedule
 from torchrl_mcnn.memories.builders import build_memories
 from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 
@@ -51,6 +53,9 @@ offline = _offline_utils()
 logger = logging.getLogger("mcnn_online")
 
 ACTORS = ("mcnn", "mlp", "mlp_tanh")
+#: ``offline.objective``: ``bc`` trains the actor by behaviour cloning and the critics by the loss's critic terms;
+#: ``loss`` trains everything with the online loss (TD3+BC / IQL / SAC) from the first step.
+OFFLINE_OBJECTIVES = ("bc", "loss")
 LOSSES = ("td3bc", "iql", "sac")
 DETERMINISTIC_LOSSES = ("td3bc",)
 #: The (actor, loss) rows the recipe builds. ``mcnn`` with ``iql``/``sac`` needs the probabilistic MCNN actor.
@@ -113,6 +118,10 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     chk(cfg, "num_episodes", minimum=1, optional=True)
     chk(cfg, "num_steps", minimum=1, optional=True)
     chk(cfg, "offline.steps", minimum=0, what=" (gradient steps on the offline data before collection)")
+    objective = offline._get(cfg, "offline.objective")
+    if objective not in OFFLINE_OBJECTIVES:
+        raise ValueError(f"Config key 'offline.objective' is {objective!r}; use one of {', '.join(OFFLINE_OBJECTIVES)} "
+                         f"(bc: the actor by behaviour cloning, the critics by the loss; loss: the online loss).")
     chk(cfg, "online.frames", minimum=0, what=" (env steps of the online phase)")
     chk(cfg, "online.frames_per_batch", minimum=1)
     chk(cfg, "online.anneal_frames", minimum=0, what=" (0: keep the offline fraction fixed)")
@@ -314,9 +323,12 @@ def _mcnn_actor(ds, cfg: Mapping[str, Any], low: torch.Tensor, high: torch.Tenso
     mem = cfg["memory"]
     bank = build_memories(ds.obs, ds.act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,
                           distance_space=mem.get("distance_space", "normalized"))
+    # the network reads network.input_norm, as the MLP actors do, so MCNN and MLP rows differ by the memories only
+    # (the memories are searched z-scored either way)
+    loc, scale, clip = input_normalization(ds.obs, cfg["network"]["input_norm"])
     return MCNNActor(bank, action_low=low, action_high=high, lamda=float(mem["lamda"]),
                      lipschitz=float(mem["lipschitz"]), squash=mem.get("squash", "hard"),
-                     num_cells=list(cfg["network"]["num_cells"]))
+                     num_cells=list(cfg["network"]["num_cells"]), input_loc=loc, input_scale=scale, input_clip=clip)
 
 
 def _probabilistic_mcnn(mcnn: MCNNActor, cfg: Mapping[str, Any]):
@@ -423,19 +435,47 @@ _LOSS_TERMS = {"td3bc": ("loss_actor", "loss_qvalue"), "iql": ("loss_actor", "lo
                "sac": ("loss_actor", "loss_qvalue", "loss_alpha")}
 
 
-def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: int) -> dict[str, float]:
+def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int) -> torch.Tensor:
+    """MSE between the actor's deterministic action and the demonstrated ``action`` (the offline recipe's BC).
+
+    The deterministic action is the one evaluated: the MCNN action for MCNN actors (deterministic or
+    probabilistic), ``tanh`` of the location for torchrl's ``TanhNormal`` actor. MCNN blends use the official
+    beta schedule of the leaky clip (:func:`~torchrl_mcnn.functional.beta_schedule`, step counted from 0), as
+    :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` does offline.
+    """
+    blends = [m for m in actor.modules() if hasattr(m, "beta_context")]
+    beta = beta_schedule(max(step - 1, 0))
+    with contextlib.ExitStack() as stack, set_exploration_type(ExplorationType.DETERMINISTIC):
+        for blend in blends:
+            stack.enter_context(blend.beta_context(beta))
+        out = actor(batch.select("observation").clone(False))
+    return nn.functional.mse_loss(out["action"], batch["action"])
+
+
+def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: int,
+           objective: str = "loss") -> dict[str, float]:
     """One gradient step on ``batch`` (step ``step`` counts from 1 across both phases).
 
     TD3+BC updates the actor and the target networks every ``optim.policy_delay`` steps (TD3's delay);
     IQL and SAC every step. The losses' terms touch disjoint parameters (torchrl detaches the critic in
     the actor term), so one backward of their sum and one Adam step is the sum of separate updates.
+    With ``objective="bc"`` (the offline phase's ``offline.objective``) the actor term is
+    :func:`behaviour_cloning_loss` instead of the loss's actor term (and SAC's temperature is not trained),
+    every step; the critics are trained by the loss's critic terms as usual.
     """
     out = agent.loss(batch)
     terms = list(_LOSS_TERMS[cfg["loss"]])
     actor_step = cfg["loss"] != "td3bc" or step % int(cfg["optim"]["policy_delay"]) == 0
-    if not actor_step:
-        terms.remove("loss_actor")
-    total = sum(out[t] for t in terms)
+    values = {}
+    if objective == "bc":
+        terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
+        bc = behaviour_cloning_loss(agent.actor, batch, step)
+        total = sum((out[t] for t in terms), bc)
+        values["loss_bc"] = bc
+    else:
+        if not actor_step:
+            terms.remove("loss_actor")
+        total = sum(out[t] for t in terms)
     if not torch.isfinite(total):
         raise FloatingPointError(f"Gradient step {step}: the loss is not finite ({ {t: float(out[t]) for t in terms} }).")
     agent.optim.zero_grad(set_to_none=True)
@@ -443,7 +483,8 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     agent.optim.step()
     if actor_step:
         agent.target_updater.step()
-    return {t: float(out[t].detach()) for t in _LOSS_TERMS[cfg["loss"]]}
+    values.update({t: out[t] for t in _LOSS_TERMS[cfg["loss"]]})
+    return {t: float(v.detach()) for t, v in values.items()}
 
 
 # ----------------------------------------------------------------------------- collection
@@ -583,6 +624,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
             save_checkpoint(ckpt, phase=phase, counters=counters, agent=agent, rb=rb, history=history, config=cfg)
 
     off_steps, frames_total = int(cfg["offline"]["steps"]), int(cfg["online"]["frames"])
+    off_objective = cfg["offline"].get("objective", "loss")
     fpb, utd = int(cfg["online"]["frames_per_batch"]), float(cfg["online"]["utd"])
     eval_interval, ckpt_interval = int(cfg["eval"]["interval"]), int(cfg["checkpoint"]["interval"])
     off_ckpt = int(cfg["checkpoint"].get("offline_interval", 0) or 0)
@@ -608,7 +650,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                         counters["grad_steps"] += 1
                         counters["offline_steps"] += 1
                         values = update(agent, cfg, rb.offline_buffer.sample(int(cfg["optim"]["batch_size"])),
-                                        counters["grad_steps"])
+                                        counters["grad_steps"], objective=off_objective)
                         bar.update(1)
                         if log_fn is not None and counters["grad_steps"] % 100 == 0:
                             log_fn(values, counters["grad_steps"])
