@@ -1390,7 +1390,8 @@ def _step_times() -> list[str]:
 
 
 def _online_section(cache: Path) -> list[str]:
-    """The offline-to-online rows of ``recipes/online_grid.py`` (its own cache), one table per budget."""
+    """The offline-to-online rows of ``recipes/online_grid.py`` (its own cache): one table per budget, the training
+    seeds pooled (mean +- standard error over seeds, per-seed values beside), and the issue's targets per budget."""
     if not cache.exists():
         return []
     sys.path.insert(0, str(ROOT / "recipes"))
@@ -1400,44 +1401,75 @@ def _online_section(cache: Path) -> list[str]:
     if not records:
         return []
     lines = ["## Offline-to-online", "",
-             "From `recipes/online_grid.py` (cache `benchmarks/results/online_grid/grid.jsonl`, one job per row);",
-             "every row of a table shares the budget printed above it, the eval episode seeds and the training seed.",
+             "From `recipes/online_grid.py` (cache `benchmarks/results/online_grid/grid.jsonl`, one job per row and "
+             "training seed);",
+             "every row of a table shares the budget printed above it and the eval episode seeds; the training seeds "
+             "are pooled (mean +- standard error over seeds; the per-seed values in brackets).",
              "The recipe, the rows and what was not run are in [online.md](online.md), with the plot.", ""]
+
+    def pooled(values: list[float]) -> str:
+        values = [v for v in values if math.isfinite(v)]
+        if not values:
+            return "n/a"
+        mean = float(np.mean(values))
+        if len(values) == 1:
+            return f"{mean:.1f}"
+        se = float(np.std(values, ddof=1) / math.sqrt(len(values)))
+        return f"{mean:.1f} +- {se:.1f} ({', '.join(f'{v:.1f}' for v in values)})"
+
     budgets: list = []
     for rec in records:
-        if rec["budget"] not in budgets:
-            budgets.append(rec["budget"])
+        b = {k: v for k, v in rec["budget"].items() if k != "seed"}
+        if b not in budgets:
+            budgets.append(b)
+    targets: list[str] = []
+    tasks: dict[str, set] = {}
     for b in budgets:
-        lines += [f"Budget: `{json.dumps(b, sort_keys=True)}`", "",
-                  "| row | actor | loss | offline (step 0) | lowest early | final | steps to 80 | success step 0 / final | minutes |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for rec in (r for r in records if r["budget"] == b):
-            s = online_grid.summarize_row(rec)
-            reach = s["steps_to_80"] if s["steps_to_80"] is not None else "not reached"
-            lines.append(f"| {s['row']} | {rec['actor']} | {rec['loss']} | {s['offline']:.1f} | {s['dip']:.1f} | "
-                         f"{s['final']:.1f} | {reach} | {s['success_offline']:.2f} / {s['success_final']:.2f} | {s['wall_minutes']:.1f} |")
+        recs = [r for r in records if {k: v for k, v in r["budget"].items() if k != "seed"} == b]
+        names = list(dict.fromkeys(r["row"] for r in recs))
+        seeds = sorted({r["budget"]["seed"] for r in recs})
+        tasks.setdefault(b["task"], set()).update(seeds)
+        lines += [f"Budget: `{json.dumps(b, sort_keys=True)}`, training seeds {seeds}", "",
+                  "| row | actor | loss | seeds | offline (step 0) | lowest early | final | dip minus offline | "
+                  "steps to 80 (per seed) | success step 0 / final | minutes |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        rows = {}
+        for name in names:
+            mine = sorted((r for r in recs if r["row"] == name), key=lambda r: r["budget"]["seed"])
+            sums = [online_grid.summarize_row(r) for r in mine]
+            rows[name] = sums
+            reach = ", ".join(str(x["steps_to_80"]) if x["steps_to_80"] is not None else "-" for x in sums)
+            lines.append(
+                f"| {name} | {mine[0]['actor']} | {mine[0]['loss']} | {len(sums)} | "
+                f"{pooled([x['offline'] for x in sums])} | {pooled([x['dip'] for x in sums])} | "
+                f"{pooled([x['final'] for x in sums])} | {pooled([x['dip'] - x['offline'] for x in sums])} | "
+                f"{reach} | {np.mean([x['success_offline'] for x in sums]):.2f} / "
+                f"{np.mean([x['success_final'] for x in sums]):.2f} | "
+                f"{np.mean([x['wall_minutes'] for x in sums]):.1f} |")
         lines.append("")
-    lines += ["Targets (the MCNN actor ends above the MLP actor under the same loss on at least 2 of 3 tasks; its dip",
-              "is at most 5 points below its offline score on every task), per budget, from the rows above:", ""]
-    tasks = {b["task"] for b in budgets}
-    for b in budgets:
-        rows = {r["row"]: online_grid.summarize_row(r) for r in records if r["budget"] == b}
+
+        def mean(name, key, rows=rows):
+            vals = [x[key] for x in rows.get(name, []) if math.isfinite(x[key])]
+            return float(np.mean(vals)) if vals else math.nan
+
         parts = []
         for loss in ("td3bc", "iql"):
-            m, p = rows.get(f"mcnn_{loss}"), rows.get(f"mlp_{loss}")
-            if m and p:
-                parts.append(f"{loss}: MCNN {m['final']:.2f} vs MLP {p['final']:.2f} "
-                             f"({'above' if m['final'] > p['final'] else 'not above'})")
-        dips = [f"{n} {r['dip'] - r['offline']:+.1f}" for n, r in rows.items() if n.startswith("mcnn") and
-                math.isfinite(r["dip"]) and math.isfinite(r["offline"])]
-        best = max((r["final"] for r in rows.values()), default=math.nan)
-        best_success = max((r["success_final"] for r in rows.values()), default=math.nan)
+            m, p = f"mcnn_{loss}", f"mlp_{loss}"
+            if rows.get(m) and rows.get(p):
+                mf, pf = mean(m, "final"), mean(p, "final")
+                parts.append(f"{loss}: MCNN {mf:.2f} vs MLP {pf:.2f} ({'above' if mf > pf else 'not above'})")
+        dips = [f"{n} {float(np.mean([x['dip'] - x['offline'] for x in r])):+.1f}" for n, r in rows.items()
+                if n.startswith("mcnn") and all(math.isfinite(x["dip"] - x["offline"]) for x in r)]
         if dips:
-            parts.append(f"dip minus offline score: {', '.join(dips)}")
-        parts.append(f"best final score of any row {best:.1f} (success {best_success:.2f})")
-        lines.append(f"- {b['task']} (seed {b['seed']}, {b['frames']} online steps): " + "; ".join(parts) + ".")
-    lines += ["", f"Tasks run: {len(tasks)} of 3 ({', '.join(sorted(tasks))}), one seed each: the targets are not "
-              "judged on this evidence.", ""]
+            parts.append(f"dip minus offline score (seed mean): {', '.join(dips)}")
+        frames = b["frames"]
+        targets.append(f"- {b['task']} ({frames} online steps, offline objective {b.get('offline_objective')}, "
+                       f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}): " + "; ".join(parts) + ".")
+    lines += ["Targets (the MCNN actor ends above the MLP actor under the same loss on at least 2 of 3 tasks; its dip",
+              "is at most 5 points below its offline score on every task), per budget, from the rows above:", "",
+              *targets, "",
+              f"Tasks run: {len(tasks)} of 3 ({', '.join(f'{t} (seeds {sorted(s)})' for t, s in sorted(tasks.items()))}); "
+              "every budget is far below the issue's 100k online steps (see online.md).", ""]
     return lines
 
 

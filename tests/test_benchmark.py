@@ -201,3 +201,37 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     validation = {s for s in seen if s >= benchmark.VAL_SEED}
     assert validation == {benchmark.VAL_SEED, benchmark.VAL_SEED + benchmark.VAL_SEED_STRIDE}
     assert set(seen) - validation == {benchmark.EVAL_SEED}  # the eval seeds only for the rows' scores
+
+
+def _online_record(row, actor, loss, seed, scores, final, budget_extra=None):
+    budget = {"task": "door-expert", "num_episodes": 5, "num_steps": None, "seed": seed, "offline_steps": 2000,
+              "frames": 10000, "utd": 0.25, "eval_interval": 2000, "eval_episodes": 10, "offline_objective": "bc",
+              "network_input_norm": "none", **(budget_extra or {})}
+    curve = [{"frames": 2000 * i, "grad_steps": 2000 + 500 * i, "normalized_mean": v, "success_rate": 0.5,
+              "wall_seconds": 60.0 * (i + 1)} for i, v in enumerate(scores)]
+    return {"row": row, "budget": budget, "actor": actor, "loss": loss, "final_normalized": final,
+            "final_success": 0.5, "counters": {}, "curve": curve}
+
+
+def test_online_section_pools_the_training_seeds(tmp_path):
+    """One table per budget with the seeds pooled (mean, SE, per-seed values), the dip and the MCNN/MLP target;
+    rows cached before the budget gained its offline_objective / network_input_norm keys stay apart, labelled."""
+    cache = tmp_path / "grid.jsonl"
+    recs = [
+        _online_record("mcnn_td3bc", "mcnn", "td3bc", 0, [100.0, 90.0, 95.0], 96.0),
+        _online_record("mcnn_td3bc", "mcnn", "td3bc", 1, [102.0, 98.0, 99.0], 100.0),
+        _online_record("mlp_td3bc", "mlp", "td3bc", 0, [101.0, 60.0, 70.0], 72.0),
+        _online_record("mlp_td3bc", "mlp", "td3bc", 1, [99.0, 50.0, 80.0], 84.0),
+    ]
+    old = _online_record("mcnn_td3bc", "mcnn", "td3bc", 0, [0.5, 0.6], 0.5)
+    for key in ("offline_objective", "network_input_norm"):
+        del old["budget"][key]
+    cache.write_text("\n".join(json.dumps(r) for r in [*recs, old]) + "\n")
+    text = "\n".join(benchmark._online_section(cache))
+    # the dip is the lowest score within max(20% of 10000, 2000) = the evaluation at 2000 steps
+    assert "| mcnn_td3bc | mcnn | td3bc | 2 | 101.0 +- 1.0 (100.0, 102.0) | 94.0 +- 4.0 (90.0, 98.0) | " \
+           "98.0 +- 2.0 (96.0, 100.0) | -7.0 +- 3.0 (-10.0, -4.0) |" in text
+    assert "td3bc: MCNN 98.00 vs MLP 78.00 (above)" in text
+    assert "mcnn_td3bc -7.0" in text
+    assert text.count("Budget: ") == 2 and '"offline_objective": "loss"' in text  # the old row, labelled
+    assert "training seeds [0, 1]" in text
