@@ -27,11 +27,14 @@ log = logging.getLogger("online_grid")
 
 #: name -> config overrides. The SAC peer is torchrl's sota-implementations/offline_to_online configuration:
 #: MLP TanhNormal actor, SACLoss, no offline phase, 64 optimizer steps per 1000 frames, tau 0.001, raw inputs,
-#: the offline fraction 0.5 annealed to 0 over half of the online frames.
+#: the offline fraction 0.5 annealed to 0 over half of the online frames. ``mcnn_td3bc_anneal``: lambda from the
+#: paper's 10 down to 1 (exponentially, one step per collector batch) over the online phase.
 ROWS: dict[str, dict] = {
     "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
     "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
     "mcnn_td3bc_growth": {"actor": "mcnn", "loss": "td3bc", "growth": {"enabled": True}},
+    "mcnn_td3bc_anneal": {"actor": "mcnn", "loss": "td3bc",
+                          "lamda_schedule": {"kind": "exponential", "end": 1.0, "batches": "all"}},
     "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
@@ -65,6 +68,8 @@ def row_config(name: str, args) -> dict:
             cfg["online"]["anneal_frames"] = args.frames // 2
         elif isinstance(value, dict):
             cfg[key].update(value)
+            if cfg[key].get("batches") == "all":  # lambda moves over the whole online phase, one step per batch
+                cfg[key]["batches"] = max(1, args.frames // int(cfg["online"]["frames_per_batch"]))
         else:
             cfg[key] = value
     tag = f"{args.task}-n{args.num_episodes}-s{args.num_steps}-off{args.offline_steps}-f{args.frames}-utd{args.utd:g}"
