@@ -29,12 +29,16 @@ log = logging.getLogger("online_grid")
 #: MLP TanhNormal actor, SACLoss, no offline phase, 64 optimizer steps per 1000 frames, tau 0.001, raw inputs,
 #: the offline fraction 0.5 annealed to 0 over half of the online frames. ``mcnn_td3bc_anneal``: lambda from the
 #: paper's 10 down to 1 (exponentially, one step per collector batch) over the online phase.
+#: ``mcnn_interp_td3bc``: every offline point a memory and lambda 1 (the interpolating variant's memories, with
+#: the lambda rollout validation chose most often at door-expert; no selection here), so the memories are used.
 ROWS: dict[str, dict] = {
     "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
     "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
     "mcnn_td3bc_growth": {"actor": "mcnn", "loss": "td3bc", "growth": {"enabled": True}},
     "mcnn_td3bc_anneal": {"actor": "mcnn", "loss": "td3bc",
                           "lamda_schedule": {"kind": "exponential", "end": 1.0, "batches": "all"}},
+    "mcnn_interp_td3bc": {"actor": "mcnn", "loss": "td3bc", "memory": {"builder": "random", "fraction": 1.0,
+                                                                     "lamda": 1.0}},
     "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
