@@ -754,8 +754,14 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")
-    if bb:
-        lines += _backbones_section(bb, main)
+    if bb:  # one section per network input normalization (the recipe default first); 1-NN trains nothing: in each
+        default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
+        norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] != "nn1"},
+                       key=lambda n: (n != default_norm, n))
+        for norm in norms or ["isotropic"]:
+            rows = [r for r in bb if r["method"] == "nn1" or r.get("input_norm", "isotropic") == norm]
+            lines += _backbones_section(rows, main, title_suffix="" if norm == default_norm else
+                                        f" (network input {norm}, not the recipe's default)")
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
@@ -1108,7 +1114,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--norms", nargs="+", default=["none"], choices=INPUT_NORMS,
                    help="norms grid: the MLP-BC input normalizations to run")
     p.add_argument("--input-norm", default=None, choices=(*INPUT_NORMS, "auto"),
-                   help="select grid: the network's input normalization (default: the recipe's network.input_norm)")
+                   help="select and backbones grids: the network's input normalization (default: the recipe's "
+                        "network.input_norm)")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
     p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")
@@ -1237,6 +1244,11 @@ def _backbone_cells() -> list[dict]:
 def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
     """nn1 once per cell (nothing trained), then every backbone method per seed (seed-major: seed 0 first)."""
     methods = [m for m in BACKBONE_GRID_METHODS if not args.methods or m in args.methods]
+    norm = args.input_norm or _base_cfg(args)["network"]["input_norm"]
+    if norm == "auto":
+        raise ValueError("--input-norm auto is for the select grid; give the backbones grid one normalization.")
+    # keys made before the input normalization joined them were all isotropic: those stay valid
+    key_norm = None if norm == "isotropic" else norm
     jobs = []
     if not args.methods or "nn1" in args.methods:
         jobs.append(dict(grid="backbones", cell=cell, method="nn1", seed=0, episodes=episodes, overrides={}, steps=0))
@@ -1254,7 +1266,7 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                 if args.diffusion_lr is not None:
                     over["optim.lr"] = args.diffusion_lr
             jobs.append(dict(grid="backbones", cell=cell, method=method, seed=seed, episodes=episodes, overrides=over,
-                             steps=steps, snapshots=args.snapshots))
+                             steps=steps, snapshots=args.snapshots, input_norm=key_norm))
     return jobs
 
 
@@ -1268,6 +1280,7 @@ def _backbone_cfg(job: dict) -> dict:
     cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
                num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
     cfg["interp"]["lambdas"] = list(INTERP_LAMBDAS)
+    cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
     cfg["select"].update(mode="rollout", early_stop=True, val_episodes=job["val_episodes"], val_seed=VAL_SEED,
                          interval=max(job["steps"] // max(job.get("snapshots") or 4, 1), 1))
     for k, v in job["overrides"].items():
@@ -1473,7 +1486,7 @@ def _online_section(cache: Path) -> list[str]:
     return lines
 
 
-def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
+def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "") -> list[str]:
     """Diffusion and BeT backbones (issue 10): last and best-on-validation scores, targets, beside the MLP rows."""
     cells, by = _group(bb)
     _, main_by = _group(main)
@@ -1490,7 +1503,7 @@ def _backbones_section(bb: list[dict], main: list[dict]) -> list[str]:
         if r["method"] != "nn1":
             steps.setdefault("bet" if r["method"] in ("bet", "mcnn_bet", "bet_interp") else "diffusion", set()).add(
                 (r["steps"], r["lr"], _trunk(r)))
-    lines = ["## Backbones (diffusion and behaviour transformers)", "",
+    lines = [f"## Backbones (diffusion and behaviour transformers){title_suffix}", "",
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
              "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input "

@@ -119,6 +119,22 @@ def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows)
     assert "MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos" in with_strong
 
 
+def test_backbone_jobs_carry_their_network_normalization_in_the_key():
+    """A backbones rerun at the recipe's default (none) must not be taken for the cached isotropic rows."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "diffusion_bc",
+            "--seeds", "0"]
+    default = benchmark._jobs(parse(cell))
+    iso = benchmark._jobs(parse([*cell, "--input-norm", "isotropic"]))
+    assert [j["method"] for j in default] == ["diffusion_bc"]
+    assert '"input_norm": "none"' in default[0]["key"]
+    assert '"input_norm"' not in iso[0]["key"]  # the keys of the rows cached before (all isotropic) stay valid
+    assert benchmark._backbone_cfg(default[0])["network"]["input_norm"] == "none"
+    assert benchmark._backbone_cfg(iso[0])["network"]["input_norm"] == "isotropic"
+    with pytest.raises(ValueError, match="select grid"):
+        benchmark._jobs(parse([*cell, "--input-norm", "auto"]))
+
+
 def test_select_jobs_carry_their_network_normalization_in_the_key():
     parse = benchmark.build_parser().parse_args
     cell = ["--grid", "select", "--tasks", "door-expert", "--num-episodes", "10"]
