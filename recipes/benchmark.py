@@ -759,7 +759,10 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] != "nn1"},
                        key=lambda n: (n != default_norm, n))
         for norm in norms or ["isotropic"]:
-            rows = [r for r in bb if r["method"] == "nn1" or r.get("input_norm", "isotropic") == norm]
+            trained = [r for r in bb if r["method"] != "nn1" and r.get("input_norm", "isotropic") == norm]
+            cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
+            rows = [r for r in bb if r["method"] == "nn1" and json.dumps(r["cell"], sort_keys=True) in cells_here]
+            rows += trained
             lines += _backbones_section(rows, main, title_suffix="" if norm == default_norm else
                                         f" (network input {norm}, not the recipe's default)")
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
@@ -1507,7 +1510,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "")
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
              "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input "
-             f"{', '.join(f'`{n}`' for n in sorted({r.get('input_norm', 'isotropic') for r in bb}))} (memories "
+             f"{', '.join(f'`{n}`' for n in sorted({r.get('input_norm', 'isotropic') for r in bb if r['method'] != 'nn1'}))} (memories "
              "searched z-scored), trained and evaluated on the CPU with 1 torch thread per job, `nice -n 5`, on the shared 2-core "
              "machine while other jobs ran (load average 7-10), so wall times are several times an idle machine's.", "",
              f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "

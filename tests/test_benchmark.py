@@ -251,3 +251,19 @@ def test_online_section_pools_the_training_seeds(tmp_path):
     assert "mcnn_td3bc -7.0" in text
     assert text.count("Budget: ") == 2 and '"offline_objective": "loss"' in text  # the old row, labelled
     assert "training seeds [0, 1]" in text
+
+
+def test_backbones_report_has_one_section_per_normalization(tmp_path):
+    """The committed backbone caches hold isotropic rows and the rerun at the default (none): two sections, the
+    default first, each with only its own trained rows (and 1-NN only where that normalization has rows)."""
+    out = tmp_path / "results.md"
+    benchmark.main(["--report-only", "--out", str(out)])
+    text = out.read_text()
+    heads = [line for line in text.splitlines() if line.startswith("## Backbones")]
+    assert heads == ["## Backbones (diffusion and behaviour transformers)",
+                     "## Backbones (diffusion and behaviour transformers) (network input isotropic, not the recipe's "
+                     "default)"]
+    default = text.split(heads[0] + "\n", 1)[1].split(heads[1], 1)[0]
+    assert "network input `none`" in default and "`isotropic`" not in default.split("\n- Eval", 1)[0]
+    rows = [line for line in default.splitlines() if line.startswith("| ") and "main grid" not in line]
+    assert rows and all(line.startswith("| door-expert | 10 demos") for line in rows[1:]), rows[:3]
