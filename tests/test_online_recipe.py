@@ -96,6 +96,20 @@ def test_offline_bc_objective_clones_the_demonstrations(datasets_path, tmp_path,
         assert torch.equal(state[k], v), k
 
 
+@pytest.mark.parametrize("objective", ["bc", "loss"])
+def test_a_non_finite_loss_names_its_terms(datasets_path, tmp_path, objective):
+    cfg = _cfg(tmp_path, actor="mlp", loss="td3bc")
+    ds = utils.offline.make_dataset(cfg)
+    rb = utils.make_offline_buffer(cfg, ds)
+    env = utils.make_env(ds.task)
+    agent = utils.make_agent(cfg, ds, env.action_spec)
+    env.close()
+    batch = rb.sample(32)
+    batch["next", "reward"][0] = float("nan")
+    with pytest.raises(FloatingPointError, match="step 2: the loss is not finite.*loss_qvalue"):
+        utils.update(agent, cfg, batch, 2, objective=objective)
+
+
 def _weights(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items() if isinstance(v, torch.Tensor)}
 

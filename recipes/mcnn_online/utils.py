@@ -34,6 +34,7 @@ from torchrl_mcnn.data import load_minari_tensordict
 from torchrl_mcnn.envs.factory import make_env
 from torchrl_mcnn.functional import beta_schedule
 from torchrl_mcnn.memories.builders import build_memories
+from torchrl_mcnn.modules.mcnn import MCNNBlend
 from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 
 
@@ -443,7 +444,7 @@ def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int) -> torch.Ten
     beta schedule of the leaky clip (:func:`~torchrl_mcnn.functional.beta_schedule`, step counted from 0), as
     :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` does offline.
     """
-    blends = [m for m in actor.modules() if hasattr(m, "beta_context")]
+    blends = [m for m in actor.modules() if isinstance(m, MCNNBlend)]
     beta = beta_schedule(max(step - 1, 0))
     with contextlib.ExitStack() as stack, set_exploration_type(ExplorationType.DETERMINISTIC):
         for blend in blends:
@@ -469,15 +470,13 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     values = {}
     if objective == "bc":
         terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
-        bc = behaviour_cloning_loss(agent.actor, batch, step)
-        total = sum((out[t] for t in terms), bc)
-        values["loss_bc"] = bc
-    else:
-        if not actor_step:
-            terms.remove("loss_actor")
-        total = sum(out[t] for t in terms)
+        values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step)
+    elif not actor_step:
+        terms.remove("loss_actor")
+    parts = {**{t: out[t] for t in terms}, **values}
+    total = sum(parts.values())
     if not torch.isfinite(total):
-        raise FloatingPointError(f"Gradient step {step}: the loss is not finite ({ {t: float(out[t]) for t in terms} }).")
+        raise FloatingPointError(f"Gradient step {step}: the loss is not finite ({ {t: float(v) for t, v in parts.items()} }).")
     agent.optim.zero_grad(set_to_none=True)
     total.backward()
     agent.optim.step()
@@ -624,7 +623,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
             save_checkpoint(ckpt, phase=phase, counters=counters, agent=agent, rb=rb, history=history, config=cfg)
 
     off_steps, frames_total = int(cfg["offline"]["steps"]), int(cfg["online"]["frames"])
-    off_objective = cfg["offline"].get("objective", "loss")
+    off_objective = cfg["offline"]["objective"]
     fpb, utd = int(cfg["online"]["frames_per_batch"]), float(cfg["online"]["utd"])
     eval_interval, ckpt_interval = int(cfg["eval"]["interval"]), int(cfg["checkpoint"]["interval"])
     off_ckpt = int(cfg["checkpoint"].get("offline_interval", 0) or 0)
