@@ -30,7 +30,9 @@ log = logging.getLogger("online_grid")
 #: the offline fraction 0.5 annealed to 0 over half of the online frames. ``mcnn_td3bc_anneal``: lambda from the
 #: paper's 10 down to 1 (exponentially, one step per collector batch) over the online phase.
 #: ``mcnn_interp_td3bc``: every offline point a memory and lambda 1 (the interpolating variant's memories, with
-#: the lambda rollout validation chose most often at door-expert; no selection here), so the memories are used.
+#: the lambda rollout validation chose most often at door-expert; no selection here). Measured flaw: each training
+#: state is its own memory (w = 1), so cloning gives its network no gradient (docs/online.md); the offline
+#: recipe's variant trains the network as MLP-BC first, which this recipe does not do yet.
 ROWS: dict[str, dict] = {
     "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
     "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
@@ -193,9 +195,11 @@ def main(argv=None) -> None:
     p.add_argument("--num-steps", type=int, default=None, help="or the first N transitions (PointMaze)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--offline-steps", type=int, default=2000)
-    p.add_argument("--offline-objective", default="bc", choices=["bc", "loss"],
+    recipe = _train().utils  # the recipe's own lists of names, not copies
+    p.add_argument("--offline-objective", default="bc", choices=list(recipe.OFFLINE_OBJECTIVES),
                    help="the offline phase: bc (actor by behaviour cloning, critics by the loss) or loss")
-    p.add_argument("--network-input-norm", default="none", help="every actor's network input (recipe network.input_norm)")
+    p.add_argument("--network-input-norm", default="none", choices=list(recipe.INPUT_NORMS),
+                   help="every actor's network input (recipe network.input_norm)")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)
