@@ -69,16 +69,23 @@ def test_each_combination_runs_end_to_end(datasets_path, tmp_path, actor, loss):
     assert list((tmp_path / "run").rglob("*.csv"))
 
 
+def _agent(cfg):
+    """The recipe's agent and offline buffer for ``cfg`` (no env kept open)."""
+    ds = utils.offline.make_dataset(cfg)
+    rb = utils.make_offline_buffer(cfg, ds)
+    env = utils.make_env(ds.task)
+    try:
+        return utils.make_agent(cfg, ds, env.action_spec), rb
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize(("actor", "loss"), [("mcnn", "td3bc"), ("mlp_tanh", "sac"), ("mcnn", "iql")])
 def test_offline_bc_objective_clones_the_demonstrations(datasets_path, tmp_path, actor, loss):
     """``offline.objective=bc``: the actor's deterministic action moves to the demonstrated one (MSE falls), the
     critics still take their loss's steps, and SAC's temperature is left alone."""
     cfg = _cfg(tmp_path, actor=actor, loss=loss)
-    ds = utils.offline.make_dataset(cfg)
-    rb = utils.make_offline_buffer(cfg, ds)
-    env = utils.make_env(ds.task)
-    agent = utils.make_agent(cfg, ds, env.action_spec)
-    env.close()
+    agent, rb = _agent(cfg)
     batch = rb.sample(128)
     with torch.no_grad():
         before = float(utils.behaviour_cloning_loss(agent.actor, batch, step=1000))
@@ -99,11 +106,7 @@ def test_offline_bc_objective_clones_the_demonstrations(datasets_path, tmp_path,
 @pytest.mark.parametrize("objective", ["bc", "loss"])
 def test_a_non_finite_loss_names_its_terms(datasets_path, tmp_path, objective):
     cfg = _cfg(tmp_path, actor="mlp", loss="td3bc")
-    ds = utils.offline.make_dataset(cfg)
-    rb = utils.make_offline_buffer(cfg, ds)
-    env = utils.make_env(ds.task)
-    agent = utils.make_agent(cfg, ds, env.action_spec)
-    env.close()
+    agent, rb = _agent(cfg)
     batch = rb.sample(32)
     batch["next", "reward"][0] = float("nan")
     with pytest.raises(FloatingPointError, match="step 2: the loss is not finite.*loss_qvalue"):
