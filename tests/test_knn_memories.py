@@ -228,3 +228,16 @@ def test_unknown_or_missing_backend(monkeypatch):
     monkeypatch.setitem(sys.modules, "faiss", None)
     with pytest.raises(ImportError, match="pip install faiss-cpu"):
         MemoryBank(3, 1, search_backend="faiss")
+
+
+def test_knn_weight_never_exceeds_one_in_float32():
+    """w is a convex combination of values in [0, 1]; summed in float32 it can round above 1 (lambda 0, k > 1),
+    which would make the bound 2 L (1 - w) negative: the term clamps it."""
+    from torchrl_mcnn.modules.mcnn import knn_memory_term
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.rand(4096, 11, generator=g) * 3
+    kappa = torch.softmax(-d / 0.2556, -1)
+    assert (kappa.sum(-1) > 1).any()  # the rounding this guards against happens on these inputs
+    _, w = knn_memory_term(torch.zeros(4096, 11, 2), d, 0.0, temperature=0.2556)
+    assert (w <= 1).all() and (w >= 1 - 1e-6).all()

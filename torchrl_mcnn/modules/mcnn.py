@@ -330,7 +330,8 @@ def knn_memory_term(
         )
     kappa = torch.softmax(-distances / temperature, dim=-1)
     a_m = (kappa.unsqueeze(-1) * actions).sum(-2)
-    w = (kappa * memory_weight(distances, lamda)).sum(-1, keepdim=True)
+    # a convex combination of values in [0, 1]; the clamp removes float32 rounding above 1 (k > 1, lambda 0)
+    w = (kappa * memory_weight(distances, lamda)).sum(-1, keepdim=True).clamp(max=1.0)
     return a_m, w
 
 
