@@ -1433,15 +1433,18 @@ def _online_section(cache: Path) -> list[str]:
         se = float(np.std(values, ddof=1) / math.sqrt(len(values)))
         return f"{mean:.1f} +- {se:.1f} ({', '.join(f'{v:.1f}' for v in values)})"
 
+    def unseeded(rec: dict) -> dict:  # the budget without the training seed: the seeds of a budget are pooled
+        return {k: v for k, v in rec["budget"].items() if k != "seed"}
+
     budgets: list = []
     for rec in records:
-        b = {k: v for k, v in rec["budget"].items() if k != "seed"}
+        b = unseeded(rec)
         if b not in budgets:
             budgets.append(b)
     targets: list[str] = []
     tasks: dict[str, set] = {}
     for b in budgets:
-        recs = [r for r in records if {k: v for k, v in r["budget"].items() if k != "seed"} == b]
+        recs = [r for r in records if unseeded(r) == b]
         names = list(dict.fromkeys(r["row"] for r in recs))
         seeds = sorted({r["budget"]["seed"] for r in recs})
         tasks.setdefault(b["task"], set()).update(seeds)
