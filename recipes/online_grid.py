@@ -31,8 +31,10 @@ log = logging.getLogger("online_grid")
 #: paper's 10 down to 1 (exponentially, one step per collector batch) over the online phase.
 #: ``mcnn_interp_td3bc``: every offline point a memory and lambda 1 (the interpolating variant's memories, with
 #: the lambda rollout validation chose most often at door-expert; no selection here). Measured flaw: each training
-#: state is its own memory (w = 1), so cloning gives its network no gradient (docs/online.md); the offline
-#: recipe's variant trains the network as MLP-BC first, which this recipe does not do yet.
+#: state is its own memory (w = 1), so cloning gives its network no gradient (docs/online.md).
+#: ``mcnn_interp_cloned_*``: the same memories around a network cloned alone first (``offline.clone=network``, as
+#: the offline recipe's variant trains its MLP-BC network), the variant's tanh squash; lambda fixed at 1, not
+#: selected (the offline variant chooses k and lambda on validation; this grid does not).
 ROWS: dict[str, dict] = {
     "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
     "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
@@ -41,6 +43,10 @@ ROWS: dict[str, dict] = {
                           "lamda_schedule": {"kind": "exponential", "end": 1.0, "batches": "all"}},
     "mcnn_interp_td3bc": {"actor": "mcnn", "loss": "td3bc", "memory": {"builder": "random", "fraction": 1.0,
                                                                      "lamda": 1.0}},
+    "mcnn_interp_cloned_td3bc": {"actor": "mcnn", "loss": "td3bc", "offline": {"clone": "network"},
+                                 "memory": {"builder": "random", "fraction": 1.0, "lamda": 1.0, "squash": "tanh"}},
+    "mcnn_interp_cloned_iql": {"actor": "mcnn", "loss": "iql", "offline": {"clone": "network"},
+                               "memory": {"builder": "random", "fraction": 1.0, "lamda": 1.0, "squash": "tanh"}},
     "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},

@@ -77,6 +77,22 @@ def test_actor_equals_mcnn_blend_in_normalized_units(bank):
     assert torch.equal(out["memory", "weight"], w)
 
 
+def test_network_action_is_the_action_where_w_is_zero_and_ignores_the_memories(bank):
+    raw = torch.tensor([3.0, -0.4])
+    actor = MCNNActor(bank, Constant(raw), action_spec=SPEC, lipschitz=0.5, squash="tanh")
+    at_memory = TensorDict({"observation": bank.observations[:4].clone()}, [4])
+    net = actor.network_action(at_memory)
+    assert list(at_memory.keys()) == ["observation"]  # nothing written
+    expected = (0.5 * torch.tanh(raw) * 2).expand(4, 2)
+    torch.testing.assert_close(net, expected)
+    assert torch.equal(actor(at_memory.clone())["action"], bank.actions[:4])  # the blend returns the memory there
+    far = TensorDict({"observation": torch.full((3, 6), 1e3)}, [3])
+    torch.testing.assert_close(actor.network_action(far), actor(far.clone())["action"])
+    # its gradient reaches the network at a memory, where the blended action's does not
+    actor.network_action(at_memory).sum().backward()
+    assert actor.backbone.module.value.grad.abs().sum() > 0
+
+
 def test_actor_batch_shapes_and_backbone_module(bank):
     actor = MCNNActor(bank, nn.Linear(6, 2), action_spec=SPEC)
     out = actor(TensorDict({"observation": torch.randn(3, 4, 6)}, [3, 4]))

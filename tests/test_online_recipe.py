@@ -213,6 +213,7 @@ def test_offline_and_online_batches_concatenate(datasets_path, tmp_path):
         (("optim", "tau"), 0.0, "'optim.tau'"),
         (("critic", "input_norm"), "l2", "'critic.input_norm'"),
         (("offline", "objective"), "td3", "'offline.objective'"),
+        (("offline", "clone"), "memories", "'offline.clone'"),
         (("network", "num_cells"), [0], "'network.num_cells'"),
         ("device", "tpu", "'device'"),
     ],
@@ -226,6 +227,41 @@ def test_config_errors_name_the_key(tmp_path, key, value, match):
     with pytest.raises(ValueError, match=match):
         train.run(cfg)
     assert not (tmp_path / "run").exists()  # nothing written before the config is checked
+
+
+def test_cloning_the_network_alone_needs_an_mcnn_actor_and_bc(tmp_path):
+    with pytest.raises(ValueError, match="'offline.clone'.*actor=mcnn and offline.objective=bc.*actor=mlp"):
+        train.run(_cfg(tmp_path, actor="mlp", offline={"clone": "network"}))
+    with pytest.raises(ValueError, match="'offline.clone'.*offline.objective=loss"):
+        train.run(_cfg(tmp_path, offline={"clone": "network", "objective": "loss"}))
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("loss", ["td3bc", "iql"])
+def test_every_point_a_memory_trains_its_network_only_when_cloned_alone(datasets_path, tmp_path, loss):
+    """The interpolating variant's memories (every training state a memory): cloning the blend gives the network no
+    gradient (w = 1 at every training state), cloning the network alone (offline.clone=network) fits it, and the
+    actor still returns the demonstrated action at a demonstrated state."""
+    memory = {"builder": "random", "fraction": 1.0, "lamda": 1.0, "squash": "tanh"}
+    results = {}
+    for clone in ("blend", "network"):
+        cfg = _cfg(tmp_path, actor="mcnn", loss=loss, memory=memory, offline={"clone": clone})
+        agent, rb = _agent(cfg)
+        mcnn = agent.actor if loss == "td3bc" else agent.actor.mcnn_actor
+        net = {k: v.clone() for k, v in mcnn.backbone.state_dict().items()}
+        batch = rb.sample(128)
+        with torch.no_grad():
+            before = float(utils.behaviour_cloning_loss(agent.actor, batch, 1000, clone="network"))
+        for step in range(1, 41):
+            utils.update(agent, cfg, batch, step, objective="bc", clone=clone)
+        with torch.no_grad():
+            after = float(utils.behaviour_cloning_loss(agent.actor, batch, 1000, clone="network"))
+            blended = float(utils.behaviour_cloning_loss(agent.actor, batch, 1000, clone="blend"))
+        moved = any(not torch.equal(v, net[k]) for k, v in mcnn.backbone.state_dict().items())
+        results[clone] = (before, after, moved)
+        assert blended < 1e-10  # at a memory the blend is the demonstrated action, whatever the network
+    assert results["blend"][2] is False and results["blend"][1] == results["blend"][0]
+    assert results["network"][2] is True and results["network"][1] < 0.7 * results["network"][0], results
 
 
 def test_deterministic_loss_needs_a_deterministic_actor(tmp_path):

@@ -53,6 +53,9 @@ offline:
   steps: 5000             # gradient steps on the offline data before collecting
   objective: bc           # bc: the actor by behaviour cloning (its deterministic action, MSE), the critics by the
                           # loss's critic terms; loss: every term of the online loss (TD3+BC / IQL / SAC) from the start
+  clone: blend            # bc with actor=mcnn: blend (the MCNN action, memories included: the paper's MCNN) |
+                          # network (the network's own action, the memories join after: the interpolating variant's
+                          # training; needed when every training state is a memory, where w = 1 gives no gradient)
 
 online:
   frames: 20000           # env steps of the online phase

@@ -57,6 +57,11 @@ ACTORS = ("mcnn", "mlp", "mlp_tanh")
 #: ``offline.objective``: ``bc`` trains the actor by behaviour cloning and the critics by the loss's critic terms;
 #: ``loss`` trains everything with the online loss (TD3+BC / IQL / SAC) from the first step.
 OFFLINE_OBJECTIVES = ("bc", "loss")
+#: ``offline.clone`` (with ``objective=bc``, MCNN actors): what behaviour cloning fits. ``blend``: the MCNN action,
+#: memories included (the paper's MCNN training); ``network``: the network's own bounded action, the memories join
+#: only after (the interpolating variant's training: where every training state is a memory, w = 1 and the blend
+#: gives the network no gradient).
+OFFLINE_CLONES = ("blend", "network")
 LOSSES = ("td3bc", "iql", "sac")
 DETERMINISTIC_LOSSES = ("td3bc",)
 #: The (actor, loss) rows the recipe builds. ``mcnn`` with ``iql``/``sac`` needs the probabilistic MCNN actor.
@@ -123,6 +128,13 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     if objective not in OFFLINE_OBJECTIVES:
         raise ValueError(f"Config key 'offline.objective' is {objective!r}; use one of {', '.join(OFFLINE_OBJECTIVES)} "
                          f"(bc: the actor by behaviour cloning, the critics by the loss; loss: the online loss).")
+    clone = offline._get(cfg, "offline.clone")
+    if clone not in OFFLINE_CLONES:
+        raise ValueError(f"Config key 'offline.clone' is {clone!r}; use one of {', '.join(OFFLINE_CLONES)} "
+                         f"(blend: the MCNN action; network: the network alone, the memories join after).")
+    if clone == "network" and (actor != "mcnn" or objective != "bc"):
+        raise ValueError(f"Config key 'offline.clone' is 'network', which needs actor=mcnn and offline.objective=bc "
+                         f"(got actor={actor}, offline.objective={objective}); use offline.clone=blend.")
     chk(cfg, "online.frames", minimum=0, what=" (env steps of the online phase)")
     chk(cfg, "online.frames_per_batch", minimum=1)
     chk(cfg, "online.anneal_frames", minimum=0, what=" (0: keep the offline fraction fixed)")
@@ -436,25 +448,35 @@ _LOSS_TERMS = {"td3bc": ("loss_actor", "loss_qvalue"), "iql": ("loss_actor", "lo
                "sac": ("loss_actor", "loss_qvalue", "loss_alpha")}
 
 
-def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int) -> torch.Tensor:
+def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int, clone: str = "blend") -> torch.Tensor:
     """MSE between the actor's deterministic action and the demonstrated ``action`` (the offline recipe's BC).
 
     The deterministic action is the one evaluated: the MCNN action for MCNN actors (deterministic or
     probabilistic), ``tanh`` of the location for torchrl's ``TanhNormal`` actor. MCNN blends use the official
     beta schedule of the leaky clip (:func:`~torchrl_mcnn.functional.beta_schedule`, step counted from 0), as
-    :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` does offline.
+    :class:`~torchrl_mcnn.objectives.mcnn.MCNNLoss` does offline. With ``clone="network"`` (``offline.clone``)
+    an MCNN actor's network action (:meth:`~torchrl_mcnn.modules.mcnn.MCNNActor.network_action`) is fitted
+    instead of the blend, as MLP-BC fits its own.
     """
     blends = [m for m in actor.modules() if isinstance(m, MCNNBlend)]
     beta = beta_schedule(max(step - 1, 0))
+    obs = batch.select("observation").clone(False)
     with contextlib.ExitStack() as stack, set_exploration_type(ExplorationType.DETERMINISTIC):
         for blend in blends:
             stack.enter_context(blend.beta_context(beta))
-        out = actor(batch.select("observation").clone(False))
-    return nn.functional.mse_loss(out["action"], batch["action"])
+        if clone == "network":
+            mcnn = [m for m in actor.modules() if isinstance(m, MCNNActor)]
+            if not mcnn:
+                raise ValueError(f"behaviour_cloning_loss: clone='network' needs an MCNN actor, got "
+                                 f"{type(actor).__name__}.")
+            action = mcnn[0].network_action(obs)
+        else:
+            action = actor(obs)["action"]
+    return nn.functional.mse_loss(action, batch["action"])
 
 
 def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: int,
-           objective: str = "loss") -> dict[str, float]:
+           objective: str = "loss", clone: str = "blend") -> dict[str, float]:
     """One gradient step on ``batch`` (step ``step`` counts from 1 across both phases).
 
     TD3+BC updates the actor and the target networks every ``optim.policy_delay`` steps (TD3's delay);
@@ -470,7 +492,7 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     values = {}
     if objective == "bc":
         terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
-        values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step)
+        values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step, clone=clone)
     elif not actor_step:
         terms.remove("loss_actor")
     parts = {**{t: out[t] for t in terms}, **values}
@@ -624,6 +646,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
 
     off_steps, frames_total = int(cfg["offline"]["steps"]), int(cfg["online"]["frames"])
     off_objective = cfg["offline"]["objective"]
+    off_clone = cfg["offline"].get("clone", "blend")
     fpb, utd = int(cfg["online"]["frames_per_batch"]), float(cfg["online"]["utd"])
     eval_interval, ckpt_interval = int(cfg["eval"]["interval"]), int(cfg["checkpoint"]["interval"])
     off_ckpt = int(cfg["checkpoint"].get("offline_interval", 0) or 0)
@@ -649,7 +672,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                         counters["grad_steps"] += 1
                         counters["offline_steps"] += 1
                         values = update(agent, cfg, rb.offline_buffer.sample(int(cfg["optim"]["batch_size"])),
-                                        counters["grad_steps"], objective=off_objective)
+                                        counters["grad_steps"], objective=off_objective, clone=off_clone)
                         bar.update(1)
                         if log_fn is not None and counters["grad_steps"] % 100 == 0:
                             log_fn(values, counters["grad_steps"])

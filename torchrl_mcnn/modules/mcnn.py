@@ -287,6 +287,10 @@ class MCNNBlend(TensorDictModuleBase):
         finally:
             self.beta = previous
 
+    def network_action(self, raw: torch.Tensor) -> torch.Tensor:
+        """The network part in env units: ``unnormalize(L clip_beta(g))``, the action where ``w = 0``."""
+        return self.action_scaler.unnormalize(self.lipschitz * squash(raw, self.squash, self.beta))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         mem_action_key, distance_key, raw_key = self.in_keys
         mem_action = tensordict.get(mem_action_key)
@@ -300,7 +304,7 @@ class MCNNBlend(TensorDictModuleBase):
         # mcnn_blend in normalized units, mapped back to env units. The map is affine and the weights
         # sum to 1, so unnormalize(a_m' w + (1 - w) L clip(g)) = a_m w + (1 - w) unnormalize(L clip(g)):
         # blending in env units is the same action, and exactly the memory's action where w = 1.
-        network = self.action_scaler.unnormalize(self.lipschitz * squash(raw, self.squash, self.beta))
+        network = self.network_action(raw)
         tensordict.set(self.out_keys[0], mem_action * w + (1.0 - w) * network)
         tensordict.set(self.out_keys[1], w)
         return tensordict
@@ -557,6 +561,29 @@ class MCNNActor(TensorDictSequential):
     @property
     def blend(self) -> MCNNBlend:
         return self.module[3]
+
+    def network_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The network's own bounded action ``unnormalize(L clip_beta(g(s)))``, in env units, with no memory lookup.
+
+        It is the actor's action wherever ``w = 0``. Training it alone (behaviour cloning of this action) is how
+        the interpolating variant's network is trained before its memories join: at a memory ``w = 1`` and the
+        blended action gives the network no gradient. ``tensordict`` is not written to.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_mcnn import MCNNActor, build_memories
+            >>> obs, act = torch.randn(50, 3), torch.rand(50, 2) * 2 - 1
+            >>> actor = MCNNActor(build_memories(obs, act, method="random", fraction=1.0), lamda=1.0)
+            >>> td = TensorDict({"observation": obs[:4]}, [4])
+            >>> torch.allclose(actor(td.clone())["action"], act[:4], atol=1e-6)  # every point is a memory: w = 1
+            True
+            >>> actor.network_action(td).shape, "action" in td.keys()
+            (torch.Size([4, 2]), False)
+        """
+        obs = tensordict.select(*self.observation_scaler.in_keys).clone(False)
+        raw = self.backbone(self.observation_scaler(obs)).get(self.blend.in_keys[2])
+        return self.blend.network_action(raw)
 
     def set_memories(self, bank: MemoryBank, update_normalization: bool = True) -> None:
         """Replaces the memories with those of ``bank`` (in place: losses built earlier see them).
