@@ -1405,6 +1405,22 @@ def _step_times() -> list[str]:
     return out
 
 
+def _memory_weights(sums: list[dict]) -> str:
+    """Mean memory weight on the eval steps at online step 0 and at the last evaluation, with the (k, lambda) each
+    seed's data chose (``memory.select=holdout``); ``-`` where the actor records none (MLP, probabilistic MCNN)."""
+    w0 = [x.get("w_offline", math.nan) for x in sums]
+    w1 = [x.get("w_last", math.nan) for x in sums]
+    def mean(values: list[float]) -> str:
+        values = [v for v in values if math.isfinite(v)]
+        return f"{np.mean(values):.2f}" if values else "-"
+
+    text = "-" if not any(math.isfinite(v) for v in w0 + w1) else f"{mean(w0)} / {mean(w1)}"
+    chosen = [x.get("chosen") for x in sums if x.get("chosen")]
+    if chosen:
+        text += " (k, lambda: " + ", ".join(f"{c['k']}, {c['lamda']:g}" for c in chosen) + ")"
+    return text
+
+
 def _online_section(cache: Path) -> list[str]:
     """The offline-to-online rows of ``recipes/online_grid.py`` (its own cache): one table per budget, the training
     seeds pooled (mean +- standard error over seeds, per-seed values beside), and the issue's targets per budget."""
@@ -1450,8 +1466,8 @@ def _online_section(cache: Path) -> list[str]:
         tasks.setdefault(b["task"], set()).update(seeds)
         lines += [f"Budget: `{json.dumps(b, sort_keys=True)}`, training seeds {seeds}", "",
                   "| row | actor | loss | seeds | offline (step 0) | lowest early | final | dip minus offline | "
-                  "steps to 80 (per seed) | success step 0 / final | minutes |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "steps to 80 (per seed) | success step 0 / final | memory weight step 0 / last | minutes |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = {}
         for name in names:
             mine = sorted((r for r in recs if r["row"] == name), key=lambda r: r["budget"]["seed"])
@@ -1463,7 +1479,7 @@ def _online_section(cache: Path) -> list[str]:
                 f"{pooled([x['offline'] for x in sums])} | {pooled([x['dip'] for x in sums])} | "
                 f"{pooled([x['final'] for x in sums])} | {pooled([x['dip'] - x['offline'] for x in sums])} | "
                 f"{reach} | {np.mean([x['success_offline'] for x in sums]):.2f} / "
-                f"{np.mean([x['success_final'] for x in sums]):.2f} | "
+                f"{np.mean([x['success_final'] for x in sums]):.2f} | {_memory_weights(sums)} | "
                 f"{np.mean([x['wall_minutes'] for x in sums]):.1f} |")
         lines.append("")
 

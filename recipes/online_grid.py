@@ -34,7 +34,8 @@ log = logging.getLogger("online_grid")
 #: state is its own memory (w = 1), so cloning gives its network no gradient (docs/online.md).
 #: ``mcnn_interp_cloned_*``: the same memories around a network cloned alone first (``offline.clone=network``, as
 #: the offline recipe's variant trains its MLP-BC network), the variant's tanh squash; lambda fixed at 1, not
-#: selected (the offline variant chooses k and lambda on validation; this grid does not).
+#: selected. ``mcnn_interp_holdout_*``: the same, with k and lambda chosen from held-out demonstration episodes
+#: (``memory.select=holdout``, the offline recipe's data-only selection; no rollout, no evaluation seed).
 ROWS: dict[str, dict] = {
     "mcnn_td3bc": {"actor": "mcnn", "loss": "td3bc"},
     "mlp_td3bc": {"actor": "mlp", "loss": "td3bc"},
@@ -47,12 +48,22 @@ ROWS: dict[str, dict] = {
                                  "memory": {"builder": "random", "fraction": 1.0, "lamda": 1.0, "squash": "tanh"}},
     "mcnn_interp_cloned_iql": {"actor": "mcnn", "loss": "iql", "offline": {"clone": "network"},
                                "memory": {"builder": "random", "fraction": 1.0, "lamda": 1.0, "squash": "tanh"}},
+    "mcnn_interp_holdout_td3bc": {"actor": "mcnn", "loss": "td3bc", "offline": {"clone": "network"},
+                                  "memory": {"builder": "random", "fraction": 1.0, "squash": "tanh",
+                                             "select": "holdout"}},
+    "mcnn_interp_holdout_iql": {"actor": "mcnn", "loss": "iql", "offline": {"clone": "network"},
+                                "memory": {"builder": "random", "fraction": 1.0, "squash": "tanh",
+                                           "select": "holdout"}},
     "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
                  "optim": {"tau": 0.001}, "network": {"input_norm": "none"}, "critic": {"input_norm": "none"},
                  "anneal": "half"},
 }
+
+
+#: the deterministic MCNN actor's memory figures at each evaluation (the offline recipe's diagnostics)
+MEMORY_FIGURES = ("w_eval_mean", "w_eval_gt_001", "w_eval_gt_05", "d_eval_median")
 
 
 def _train():
@@ -135,7 +146,10 @@ def run_grid(args) -> None:
                   "final_normalized": final["normalized_mean"], "final_success": final["success_rate"],
                   "counters": final["counters"],
                   "curve": [{k: r[k] for k in ("frames", "grad_steps", "normalized_mean", "success_rate",
-                                                "wall_seconds")} for r in final["history"]]}
+                                                "wall_seconds", *MEMORY_FIGURES) if k in r} for r in final["history"]]}
+        chosen = Path(cfg["run_dir"]) / "memory_selection.json"
+        if chosen.exists():  # memory.select=holdout: the (k, lambda) the data chose
+            record["memory_selection"] = {k: v for k, v in json.loads(chosen.read_text()).items() if k in ("k", "lamda")}
         with cache.open("a") as f:
             f.write(json.dumps(record) + "\n")
         log.info("%s: final normalized %.1f", name, final["normalized_mean"])
@@ -155,7 +169,10 @@ def summarize_row(record: dict) -> dict:
     return {"row": record["row"], "offline": start, "dip": min(early) if early else math.nan,
             "last_eval": curve[-1]["normalized_mean"], "final": record["final_normalized"], "steps_to_80": reach,
             "success_offline": start_success, "success_final": record["final_success"],
-            "wall_minutes": curve[-1]["wall_seconds"] / 60}
+            "wall_minutes": curve[-1]["wall_seconds"] / 60,
+            # the deterministic MCNN actor's mean memory weight on the evaluation steps (NaN: not recorded)
+            "w_offline": first.get("w_eval_mean", math.nan), "w_last": curve[-1].get("w_eval_mean", math.nan),
+            "chosen": record.get("memory_selection")}
 
 
 def report(args) -> str:

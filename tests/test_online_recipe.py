@@ -214,6 +214,9 @@ def test_offline_and_online_batches_concatenate(datasets_path, tmp_path):
         (("critic", "input_norm"), "l2", "'critic.input_norm'"),
         (("offline", "objective"), "td3", "'offline.objective'"),
         (("offline", "clone"), "memories", "'offline.clone'"),
+        (("memory", "select"), "rollout", "'memory.select'"),
+        (("memory", "select"), "holdout", "'memory.select' is 'holdout'.*offline.clone=blend"),
+        (("memory", "k"), 0, "'memory.k'"),
         (("network", "num_cells"), [0], "'network.num_cells'"),
         ("device", "tpu", "'device'"),
     ],
@@ -262,6 +265,36 @@ def test_every_point_a_memory_trains_its_network_only_when_cloned_alone(datasets
         assert blended < 1e-10  # at a memory the blend is the demonstrated action, whatever the network
     assert results["blend"][2] is False and results["blend"][1] == results["blend"][0]
     assert results["network"][2] is True and results["network"][1] < 0.7 * results["network"][0], results
+
+
+def test_holdout_selection_chooses_k_and_lambda_from_the_data_and_is_kept_for_a_resume(datasets_path, tmp_path):
+    """memory.select=holdout: the offline recipe's held-out action error picks (k, lambda) among its candidates, the
+    actor is built with them (lambda's schedule starts there), and the run folder keeps the choice for a resume."""
+    memory = {"builder": "random", "fraction": 1.0, "select": "holdout", "k": 1, "lamda": 10.0, "squash": "tanh"}
+    cfg = _cfg(tmp_path, actor="mcnn", loss="td3bc", memory=memory, offline={"clone": "network", "steps": 30})
+    utils.validate_config(cfg)
+    ds = utils.offline.make_dataset(cfg)
+    chosen = utils.select_memory_term(cfg, ds, tmp_path / "run")
+    errors = chosen["holdout_errors"]
+    assert set(errors) == {utils.offline.candidate_key(k, lam, 30) for k, lam in [
+        (1, 0.0), (1, 0.3), (1, 1.0), (1, 3.0), (1, 10.0), (1, 1e9), (10, 0.0), (10, 0.3), (10, 1.0), (10, 3.0),
+        (10, 10.0)]}
+    best = min(errors.values())
+    assert errors[utils.offline.candidate_key(chosen["k"], chosen["lamda"], 30)] == best
+    assert all(math.isfinite(v) and v >= 0 for v in errors.values())
+    saved = json.loads((tmp_path / "run" / "memory_selection.json").read_text())
+    assert saved == chosen
+    (tmp_path / "run" / "memory_selection.json").write_text(json.dumps({**saved, "k": 10, "lamda": 0.3}))
+    again = utils.select_memory_term(cfg, ds, tmp_path / "run")  # read back, not recomputed
+    assert (again["k"], again["lamda"]) == (10, 0.3)
+    env = utils.make_env(ds.task)
+    try:
+        agent = utils.make_agent(cfg, ds, env.action_spec, again)
+    finally:
+        env.close()
+    assert agent.actor.blend.k == 10 and float(agent.actor.blend.lamda) == pytest.approx(0.3)
+    assert agent.schedule.value(0) == pytest.approx(0.3)
+    assert utils.select_memory_term({**cfg, "memory": {**memory, "select": "none"}}, ds) is None
 
 
 def test_deterministic_loss_needs_a_deterministic_actor(tmp_path):

@@ -24,6 +24,11 @@ memory:                   # the MCNN actor's memories (the offline recipe's pape
   lipschitz: 1.0
   distance_space: normalized
   squash: hard
+  k: 1                    # nearest memories in the memory term (1: the paper's; >1: the VINN-style kernel)
+  temperature: 1.0        # the k-NN kernel softmax(-d / T)
+  select: none            # none: k and lamda as given | holdout: chosen from held-out demo episodes (the offline
+                          # recipe's select.mode=holdout; needs the variant: offline.clone=network, every point a
+                          # memory: builder=random, fraction=1.0)
 
 network:                  # the actor's network (MCNN and MLP actors: the same MLP)
   num_cells: [256, 256]

@@ -60,7 +60,8 @@ def run(cfg, *, stop_after_batches: int | None = None) -> dict:
     action_spec = eval_env.action_spec
 
     # 2. actor, critics, loss, optimizer, target updates
-    agent = utils.make_agent(cfg, ds, action_spec)
+    selection = utils.select_memory_term(cfg, ds, run_dir)  # memory.select=holdout: k, lambda from the data alone
+    agent = utils.make_agent(cfg, ds, action_spec, selection)
 
     # 3. replay buffer: offline data + online experience, the offline share annealed
     rb = utils.make_replay_buffer(cfg, offline_rb)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import json
 import logging
 import math
 import os
@@ -62,6 +63,9 @@ OFFLINE_OBJECTIVES = ("bc", "loss")
 #: only after (the interpolating variant's training: where every training state is a memory, w = 1 and the blend
 #: gives the network no gradient).
 OFFLINE_CLONES = ("blend", "network")
+#: ``memory.select``: ``none`` uses ``memory.k`` / ``memory.lamda`` as given; ``holdout`` chooses them from the
+#: demonstrations alone, as the offline recipe's variant does with ``select.mode=holdout`` (:func:`select_memory_term`).
+MEMORY_SELECTIONS = ("none", "holdout")
 LOSSES = ("td3bc", "iql", "sac")
 DETERMINISTIC_LOSSES = ("td3bc",)
 #: The (actor, loss) rows the recipe builds. ``mcnn`` with ``iql``/``sac`` needs the probabilistic MCNN actor.
@@ -135,6 +139,19 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     if clone == "network" and (actor != "mcnn" or objective != "bc"):
         raise ValueError(f"Config key 'offline.clone' is 'network', which needs actor=mcnn and offline.objective=bc "
                          f"(got actor={actor}, offline.objective={objective}); use offline.clone=blend.")
+    chk(cfg, "memory.k", minimum=1, optional=True, what=" (nearest memories in the memory term)")
+    select = offline._get(cfg, "memory.select") or "none"
+    if select not in MEMORY_SELECTIONS:
+        raise ValueError(f"Config key 'memory.select' is {select!r}; use one of {', '.join(MEMORY_SELECTIONS)}.")
+    if select == "holdout":
+        mem = cfg["memory"]
+        if actor != "mcnn" or clone != "network" or mem.get("builder") != "random" or float(mem.get("fraction")) != 1.0:
+            raise ValueError(
+                "Config key 'memory.select' is 'holdout', which chooses k and lambda for the interpolating variant: "
+                "it needs actor=mcnn, offline.clone=network and every point a memory (memory.builder=random, "
+                f"memory.fraction=1.0); got actor={actor}, offline.clone={clone}, memory.builder={mem.get('builder')}, "
+                f"memory.fraction={mem.get('fraction')}. Use memory.select=none otherwise."
+            )
     chk(cfg, "online.frames", minimum=0, what=" (env steps of the online phase)")
     chk(cfg, "online.frames_per_batch", minimum=1)
     chk(cfg, "online.anneal_frames", minimum=0, what=" (0: keep the offline fraction fixed)")
@@ -332,16 +349,67 @@ class Agent:
     episode_filter: Any = None  # which collected episodes become memories (growth.enabled)
 
 
-def _mcnn_actor(ds, cfg: Mapping[str, Any], low: torch.Tensor, high: torch.Tensor, seed: int) -> MCNNActor:
+def memory_term(cfg: Mapping[str, Any], selection: Mapping[str, Any] | None = None) -> tuple[int, float]:
+    """``(k, lambda)`` of the MCNN actor: :func:`select_memory_term`'s choice, else ``memory.k`` / ``memory.lamda``."""
+    if selection is not None:
+        return int(selection["k"]), float(selection["lamda"])
+    return int(cfg["memory"].get("k", 1) or 1), float(cfg["memory"]["lamda"])
+
+
+def select_memory_term(cfg: Mapping[str, Any], ds, run_dir: Path | None = None) -> dict[str, Any] | None:
+    """``memory.select=holdout``: ``k`` and ``lambda`` of the variant chosen from the demonstrations alone.
+
+    The offline recipe's :func:`holdout_table` does the work (leave-episodes-out folds, an MLP-BC network like
+    this actor's trained on the other episodes for ``offline.steps`` steps, every candidate of the offline
+    recipe's ``interp.ks`` x ``interp.lambdas`` scored by its held-out action error); no rollout is run and no
+    evaluation seed is read. The choice is written to ``run_dir/memory_selection.json`` and read back on a
+    resume (the actor must be built with the same ``k`` to load its checkpoint). Returns ``None`` for
+    ``memory.select=none``.
+    """
+    if (cfg["memory"].get("select") or "none") == "none":
+        return None
+    path = None if run_dir is None else Path(run_dir) / "memory_selection.json"
+    if path is not None and path.exists():
+        return json.loads(path.read_text())
+    import yaml
+
+    ocfg = yaml.safe_load((Path(offline.__file__).parent / "config.yaml").read_text())
+    ocfg["network"].update(num_cells=list(cfg["network"]["num_cells"]), input_norm=cfg["network"]["input_norm"])
+    steps = max(int(cfg["offline"]["steps"]), 1)
+    ocfg["optim"].update(steps=steps, lr=float(cfg["optim"]["lr"]), batch_size=int(cfg["optim"]["batch_size"]))
+    ocfg["select"].update(mode="holdout", interval=steps)  # the network at the end of the offline phase
+    ocfg["interp"]["temperature"] = float(cfg["memory"].get("temperature", 1.0))
+    table = offline.holdout_table(ds, ocfg, int(cfg["seed"]), method="mlp_bc")
+    scores = {offline.candidate_key(k, lam, steps): table[offline.candidate_key(k, lam, steps)]
+              for k, lam in offline.variant_candidates(ocfg)}
+    from torchrl_mcnn.selection import choose_candidate
+
+    chosen = offline.parse_candidate(choose_candidate(scores, higher_is_better=False))
+    out = {"k": chosen["k"], "lamda": chosen["lamda"], "select": "holdout", "holdout_errors": scores}
+    logger.info("memory.select=holdout: k=%d, lambda=%g (held-out action error %.4g)", out["k"], out["lamda"],
+                scores[offline.candidate_key(out["k"], out["lamda"], steps)])
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2))
+    return out
+
+
+def _mcnn_actor(ds, cfg: Mapping[str, Any], low: torch.Tensor, high: torch.Tensor, seed: int,
+                selection: Mapping[str, Any] | None = None) -> MCNNActor:
     mem = cfg["memory"]
     bank = build_memories(ds.obs, ds.act, method=mem["builder"], fraction=float(mem["fraction"]), seed=seed,
                           distance_space=mem.get("distance_space", "normalized"))
     # the network reads network.input_norm, as the MLP actors do, so MCNN and MLP rows differ by the memories only
     # (the memories are searched z-scored either way)
     loc, scale, clip = input_normalization(ds.obs, cfg["network"]["input_norm"])
-    return MCNNActor(bank, action_low=low, action_high=high, lamda=float(mem["lamda"]),
+    k, lamda = memory_term(cfg, selection)
+    if k > bank.num_memories:
+        raise ValueError(f"Config key 'memory.k' is {k} but the bank holds {bank.num_memories} memories; use a "
+                         f"smaller k or more memories (memory.fraction).")
+    return MCNNActor(bank, action_low=low, action_high=high, lamda=lamda,
                      lipschitz=float(mem["lipschitz"]), squash=mem.get("squash", "hard"),
-                     num_cells=list(cfg["network"]["num_cells"]), input_loc=loc, input_scale=scale, input_clip=clip)
+                     num_cells=list(cfg["network"]["num_cells"]), input_loc=loc, input_scale=scale, input_clip=clip,
+                     k=k, kernel_temperature=float(mem.get("temperature", 1.0)))
 
 
 def _probabilistic_mcnn(mcnn: MCNNActor, cfg: Mapping[str, Any]):
@@ -352,11 +420,12 @@ def _probabilistic_mcnn(mcnn: MCNNActor, cfg: Mapping[str, Any]):
     return ProbabilisticMCNNActor.from_actor(mcnn, return_log_prob=True, **opts)
 
 
-def make_agent(cfg: Mapping[str, Any], ds, action_spec) -> Agent:
+def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, Any] | None = None) -> Agent:
     """The actor, critics, loss (torchrl's TD3BCLoss / IQLLoss / SACLoss), optimizer and target updater.
 
     Every network has ``network.num_cells`` (actor) / ``critic.num_cells`` (critics) hidden units: the MCNN
-    and MLP actors are the same 256-256 MLP, the MCNN one blended with its memories.
+    and MLP actors are the same 256-256 MLP, the MCNN one blended with its memories. ``selection``: the
+    MCNN actor's ``k`` and ``lambda`` chosen by :func:`select_memory_term` (``memory.select=holdout``).
     """
     seed = int(cfg["seed"])
     torch.manual_seed(seed)
@@ -365,7 +434,7 @@ def make_agent(cfg: Mapping[str, Any], ds, action_spec) -> Agent:
     obs_dim, act_dim = ds.obs.shape[-1], ds.act.shape[-1]
     bank = None
     if actor_name == "mcnn":
-        actor = _mcnn_actor(ds, cfg, low, high, seed)
+        actor = _mcnn_actor(ds, cfg, low, high, seed, selection)
         bank = actor.memory_bank
         if loss_name not in DETERMINISTIC_LOSSES:
             actor = _probabilistic_mcnn(actor, cfg)
@@ -422,7 +491,7 @@ def make_agent(cfg: Mapping[str, Any], ds, action_spec) -> Agent:
 
         bank = agent.bank = actor.memory_bank
         sched = cfg.get("lamda_schedule") or {}
-        mem_lamda = float(cfg["memory"]["lamda"])
+        mem_lamda = memory_term(cfg, selection)[1]
         end = sched.get("end")
         agent.schedule = LambdaSchedule(actor, start=mem_lamda, end=mem_lamda if end is None else float(end),
                                         steps=int(sched.get("batches", 0) or 0), kind=sched.get("kind", "constant"))
