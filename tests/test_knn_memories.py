@@ -195,6 +195,16 @@ def test_variant_action_errors_match_the_actor(data):
         assert err == pytest.approx(float((pred - held_act).pow(2).mean()), rel=1e-4, abs=1e-7)
     assert choose_candidate(errors, higher_is_better=False) == min(errors, key=errors.get)
     assert choose_candidate({"a": 1.0, "b": 1.0}, higher_is_better=True) == "a"
+    # a search done once (nearest_memories) gives exactly the same errors; a wrong-shaped one is refused
+    from torchrl_mcnn.selection import nearest_memories
+
+    found = nearest_memories(base, obs[200:], q, 4)
+    again = variant_action_errors(base, obs[200:], act[200:], q, held_act, ks=(1, 4), lambdas=(0.0, 1.0, 1e9),
+                                  neighbours=found)
+    assert again == errors
+    with pytest.raises(ValueError, match=r"neighbours have shapes .*expected \(200, >= 4\)"):
+        variant_action_errors(base, obs[200:], act[200:], q, held_act, ks=(1, 4), neighbours=(found[0][:, :1],
+                                                                                               found[1][:, :1]))
 
 
 # ----------------------------------------------------------------------------- a fast search backend in the bank

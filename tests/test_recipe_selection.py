@@ -128,6 +128,7 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
     [
         ("select.mode", "oracle", "select.mode' is 'oracle'"),
         ("select.folds", 1, "select.folds"),
+        ("select.holdout_max_rows", 0, "select.holdout_max_rows"),
         ("interp.ks", [0], "interp.ks"),
         ("interp.lambdas", [float("nan")], "interp.lambdas"),
         ("network.input_norm", "pca", "network.input_norm' is 'pca'"),
@@ -135,12 +136,40 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
 )
 def test_selection_config_errors(tmp_path, key, value, message):
     cfg = _cfg(tmp_path, method="mcnn_interp")
-    if key == "select.folds":
+    if key in ("select.folds", "select.holdout_max_rows"):
         cfg["select"]["mode"] = "holdout"
     section, name = key.split(".")
     cfg[section][name] = value
     with pytest.raises(ValueError, match=message):
         utils.validate_config(cfg)
+
+
+def test_holdout_table_caps_the_rows_it_scores_with_a_seeded_sample(datasets_path, tmp_path, monkeypatch):
+    """select.holdout_max_rows: each fold scores a seeded uniform sample of its held-out rows (the same sample on
+    every call), and a cap above the row count is the full table; one search serves every snapshot of a fold."""
+    from torchrl_mcnn import selection
+
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"].update(mode="holdout", interval=10, folds=3)
+    cfg["optim"]["steps"] = 20
+    ds = utils.make_dataset(cfg)
+    searches = []
+    real = selection.nearest_memories
+
+    def counted(actor, memory_observations, observations, k):
+        searches.append(observations.shape[0])
+        return real(actor, memory_observations, observations, k)
+
+    monkeypatch.setattr(selection, "nearest_memories", counted)
+    full = utils.holdout_table(ds, {**cfg, "select": {**cfg["select"], "holdout_max_rows": None}}, 0)
+    assert len(searches) == 3 and sum(searches) == ds.obs.shape[0]  # 3 folds, 2 snapshots each, one search per fold
+    above = utils.holdout_table(ds, {**cfg, "select": {**cfg["select"], "holdout_max_rows": 10**6}}, 0)
+    assert above == full
+    searches.clear()
+    capped = utils.holdout_table(ds, {**cfg, "select": {**cfg["select"], "holdout_max_rows": 50}}, 0)
+    assert searches == [50, 50, 50]
+    assert utils.holdout_table(ds, {**cfg, "select": {**cfg["select"], "holdout_max_rows": 50}}, 0) == capped
+    assert set(capped) == set(full) and capped != full
 
 
 def test_too_few_episodes_to_hold_out(datasets_path, tmp_path):

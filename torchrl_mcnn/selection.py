@@ -37,7 +37,7 @@ from torchrl_mcnn.functional import squash
 from torchrl_mcnn.memories.bank import MemoryBank
 from torchrl_mcnn.modules.mcnn import MCNNActor, knn_memory_term
 
-__all__ = ["leave_episodes_out", "variant_action_errors", "choose_candidate", "SELECTION_MODES"]
+__all__ = ["leave_episodes_out", "variant_action_errors", "nearest_memories", "choose_candidate", "SELECTION_MODES"]
 
 logger = logging.getLogger(__name__)
 
@@ -85,6 +85,7 @@ def variant_action_errors(
     *,
     ks: Sequence[int] = (1, 10),
     lambdas: Sequence[float] = (0.0, 0.3, 1.0, 3.0, 10.0, 1e9),
+    neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> dict[tuple[int, float], float]:
     """Held-out action error of every ``(k, lambda)`` variant built around ``actor``'s network.
 
@@ -92,22 +93,32 @@ def variant_action_errors(
     z-scored as ``actor.memory_bank`` is. One ``max(ks)``-nearest search and one network pass serve
     every candidate: the blend is recomputed from them, exactly as :class:`MCNNBlend` would.
 
+    Args:
+        neighbours: the ``(index, distance)`` of each query's ``max(ks)`` nearest memories, from
+            :func:`nearest_memories` with the same memories and queries. The search depends on neither the
+            network nor lambda, so one search serves every snapshot of a fold (at a million points it is
+            what costs). Default: searched here.
+
     Returns:
         ``{(k, lambda): mean squared error in normalized action units}``.
 
     Raises:
-        ValueError: if ``max(ks)`` exceeds the number of memories.
+        ValueError: if ``max(ks)`` exceeds the number of memories, or ``neighbours`` has the wrong shape.
     """
     if max(ks) > memory_observations.shape[0]:
         raise ValueError(f"variant_action_errors: k={max(ks)} but only {memory_observations.shape[0]} memories.")
-    bank = MemoryBank.from_tensors(
-        memory_observations, memory_actions, loc=actor.memory_bank.loc, scale=actor.memory_bank.scale, eps=0.0
-    )
     blend = actor.blend
     scaler = blend.action_scaler
     with torch.no_grad():
-        idx, dist = bank.knn(observations, max(ks))
-        neighbours = scaler.normalize(bank.actions[idx])
+        if neighbours is None:
+            neighbours = nearest_memories(actor, memory_observations, observations, max(ks))
+        idx, dist = neighbours
+        if idx.shape != dist.shape or idx.ndim != 2 or idx.shape[0] != observations.shape[0] or idx.shape[1] < max(ks):
+            raise ValueError(
+                f"variant_action_errors: neighbours have shapes {tuple(idx.shape)}/{tuple(dist.shape)}; expected "
+                f"({observations.shape[0]}, >= {max(ks)}) each (one row per query, max(ks) nearest memories)."
+            )
+        neighbours = scaler.normalize(memory_actions.to(memory_observations.dtype)[idx])  # as the bank stores them
         td = TensorDict({"observation": observations}, [observations.shape[0]])
         raw = actor.backbone(actor.observation_scaler(td)).get(blend.in_keys[2])
         network = float(blend.lipschitz) * squash(raw, blend.squash)
@@ -118,6 +129,20 @@ def variant_action_errors(
             pred = a_m * w + (1 - w) * network
             errors[(int(k), float(lam))] = float((pred - target).pow(2).mean())
     return errors
+
+
+def nearest_memories(
+    actor: MCNNActor, memory_observations: torch.Tensor, observations: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(index, distance)`` of the ``k`` nearest of ``memory_observations`` to each query, z-scored as
+    ``actor.memory_bank`` is (exact search), for :func:`variant_action_errors`."""
+    bank = MemoryBank.from_tensors(
+        memory_observations, torch.zeros(memory_observations.shape[0], 1, dtype=memory_observations.dtype),
+        loc=actor.memory_bank.loc, scale=actor.memory_bank.scale, eps=0.0,
+    )
+    with torch.no_grad():
+        idx, dist = bank.knn(observations, k)
+    return idx, dist
 
 
 def choose_candidate(scores: dict, *, higher_is_better: bool) -> tuple:

@@ -40,6 +40,8 @@ select:                   # how mlp_bc / mlp_bc_oversample / mcnn_interp choose 
   val_episodes: 10        # rollout: episodes per candidate, seeds val_seed, val_seed+1, ... (disjoint from eval.seed)
   val_seed: 50000
   folds: 3                # holdout: leave-episodes-out folds
+  holdout_max_rows: 50000 # holdout: score at most this many held-out rows per fold (a seeded uniform sample; the
+                          # exact search is quadratic in the data); null: every row
 
 oversample:               # mlp_bc_oversample: the rebuttal baseline
   k: 5

@@ -146,6 +146,8 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
             _check_int(cfg, "select.val_episodes", minimum=1)
         else:
             _check_int(cfg, "select.folds", minimum=2, what=" (leave-episodes-out folds)")
+            _check_int(cfg, "select.holdout_max_rows", minimum=1, optional=True,
+                       what=" (held-out rows scored per fold; null: all)")
         if method in INTERP_BACKBONE_METHODS and mode != "rollout":
             raise ValueError(f"Config key 'select.mode' is {mode!r}, but {method} chooses lambda on validation "
                              f"rollouts only: pass select.mode=rollout.")
@@ -1169,7 +1171,7 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     The fold errors are averaged, weighted by the number of held-out rows. No rollout is run and no
     evaluation or validation seed is read.
     """
-    from torchrl_mcnn.selection import leave_episodes_out, variant_action_errors
+    from torchrl_mcnn.selection import leave_episodes_out, nearest_memories, variant_action_errors
 
     sel = cfg["select"]
     episodes = ds.data["episode"]
@@ -1182,14 +1184,27 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
         sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
         policy, loss, _ = make_policy(method, sub, cfg, seed=seed * 100 + f)
         rb = make_replay_buffer(sub, cfg, method, seed=seed)
-        held_obs, held_act = ds.obs[held], ds.act[held]
-        n_held = int(held.sum())
+        rows = held.nonzero().squeeze(-1)
+        cap = sel.get("holdout_max_rows")
+        if cap is not None and rows.numel() > int(cap):
+            # a uniform sample of the held-out rows (seeded): the exact search of every held-out row among the
+            # other folds' points is quadratic in the data (hours at 1M transitions); the mean error is estimated
+            # from `cap` rows instead
+            pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
+            rows = rows[pick.sort().values]
+        held_obs, held_act = ds.obs[rows], ds.act[rows]
+        n_held = int(rows.numel())
+        search: dict = {}
 
-        def fold_errors(step: int, policy=policy, sub=sub, held_obs=held_obs, held_act=held_act, n_held=n_held) -> dict:
+        def fold_errors(step: int, policy=policy, sub=sub, held_obs=held_obs, held_act=held_act, n_held=n_held,
+                        search=search) -> dict:
             base = make_variant(policy, sub.obs, sub.act, k=1, lamda=0.0, temperature=float(cfg["interp"]["temperature"]))
+            if not search:  # the memories and the queries are the fold's: one search serves every snapshot
+                search["neighbours"] = nearest_memories(base, sub.obs, held_obs, max(1, *ks))
             # lamda 1e9 with k = 1 is the network alone (held-out points are not memories): MLP-BC's own error
             errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=sorted({1, *ks}),
-                                         lambdas=list(dict.fromkeys([*lambdas, NETWORK_ONLY])))
+                                         lambdas=list(dict.fromkeys([*lambdas, NETWORK_ONLY])),
+                                         neighbours=search["neighbours"])
             for (k, lam), e in errs.items():
                 key = candidate_key(k, lam, step)
                 total[key] = total.get(key, 0.0) + e * n_held
