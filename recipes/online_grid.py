@@ -83,6 +83,7 @@ def row_config(name: str, args) -> dict:
                progress=False, logger={"backend": "csv", "exp_name": name})
     cfg["offline"].update(steps=args.offline_steps, objective=args.offline_objective)
     cfg["network"]["input_norm"] = args.network_input_norm
+    cfg["optim"]["td3bc_alpha"] = args.td3bc_alpha
     cfg["online"].update(frames=args.frames, anneal_frames=args.frames, utd=args.utd)
     cfg["eval"].update(interval=args.eval_interval, episodes=args.eval_episodes, final_episodes=args.eval_episodes)
     cfg["checkpoint"].update(interval=args.eval_interval, offline_interval=500)
@@ -98,6 +99,8 @@ def row_config(name: str, args) -> dict:
     tag = f"{args.task}-n{args.num_episodes}-s{args.num_steps}-off{args.offline_steps}-f{args.frames}-utd{args.utd:g}"
     tag += f"-e{args.eval_interval}x{args.eval_episodes}"  # one folder per budget: a checkpoint resumes its own row
     tag += f"-{args.offline_objective}-in{args.network_input_norm}"
+    if args.td3bc_alpha != DEFAULT_TD3BC_ALPHA:  # the default keeps the folders of the rows run before the option
+        tag += f"-alpha{args.td3bc_alpha:g}"
     cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
 
@@ -106,13 +109,17 @@ def row_config(name: str, args) -> dict:
 #: everything with the online loss, and the MCNN actor's network read the z-scored observation (the MLP actors'
 #: read it unscaled).
 OLD_BUDGET = {"offline_objective": "loss", "network_input_norm": "none (MCNN actor: zscore)"}
+#: the recipe's optim.td3bc_alpha (TD3+BC's published 2.5): budgets at it do not carry the key, so the rows run
+#: before the option keep their keys
+DEFAULT_TD3BC_ALPHA = 2.5
 
 
 def budget(args) -> dict:
     return {"task": args.task, "num_episodes": args.num_episodes, "num_steps": args.num_steps, "seed": args.seed,
             "offline_steps": args.offline_steps, "frames": args.frames, "utd": args.utd,
             "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes,
-            "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm}
+            "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm,
+            **({} if args.td3bc_alpha == DEFAULT_TD3BC_ALPHA else {"td3bc_alpha": args.td3bc_alpha})}
 
 
 def read_cache(path: Path) -> list[dict]:
@@ -223,6 +230,8 @@ def main(argv=None) -> None:
                    help="the offline phase: bc (actor by behaviour cloning, critics by the loss) or loss")
     p.add_argument("--network-input-norm", default="none", choices=list(recipe.INPUT_NORMS),
                    help="every actor's network input (recipe network.input_norm)")
+    p.add_argument("--td3bc-alpha", type=float, default=DEFAULT_TD3BC_ALPHA,
+                   help="TD3+BC's alpha (recipe optim.td3bc_alpha): the weight of the Q term against the BC term")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)

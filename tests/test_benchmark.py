@@ -253,6 +253,40 @@ def test_online_section_pools_the_training_seeds(tmp_path):
     assert "training seeds [0, 1]" in text
 
 
+def test_online_section_shows_the_memory_weight_and_the_chosen_memory_term(tmp_path):
+    cache = tmp_path / "grid.jsonl"
+    rec = _online_record("mcnn_interp_holdout_td3bc", "mcnn", "td3bc", 0, [94.0, 0.6, 0.9], 0.9)
+    for point, w in zip(rec["curve"], [0.47, 0.08, 0.02]):
+        point["w_eval_mean"] = w
+    rec["memory_selection"] = {"k": 10, "lamda": 0.3}
+    mlp = _online_record("mlp_td3bc", "mlp", "td3bc", 0, [100.0, 0.5, 0.5], 0.5)
+    cache.write_text("\n".join(json.dumps(r) for r in [rec, mlp]) + "\n")
+    text = "\n".join(benchmark._online_section(cache))
+    assert "| 0.47 / 0.02 (k, lambda: 10, 0.3) |" in text
+    assert "| mlp_td3bc | mlp | td3bc | 1 |" in text and "| 0.50 / 0.50 | - |" in text  # no memories: no weight
+
+
+def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
+    import argparse
+
+    import online_grid
+
+    args = argparse.Namespace(task="door-expert", num_episodes=5, num_steps=None, seed=0, offline_steps=2000,
+                              offline_objective="bc", network_input_norm="none", frames=10000, utd=0.25,
+                              eval_interval=2000, eval_episodes=10, run_root="runs", td3bc_alpha=2.5)
+    default = online_grid.budget(args)
+    assert "td3bc_alpha" not in default  # the rows run before the option keep their keys
+    cfg = online_grid.row_config("mlp_td3bc", args)
+    assert cfg["optim"]["td3bc_alpha"] == 2.5 and "alpha" not in cfg["run_dir"]
+    args.td3bc_alpha = 0.1
+    assert online_grid.budget(args) == {**default, "td3bc_alpha": 0.1}
+    cfg = online_grid.row_config("mlp_td3bc", args)
+    assert cfg["optim"]["td3bc_alpha"] == 0.1 and "-alpha0.1" in cfg["run_dir"]
+    held = online_grid.row_config("mcnn_interp_holdout_td3bc", args)
+    assert held["offline"]["clone"] == "network" and held["memory"]["select"] == "holdout"
+    assert held["offline"]["objective"] == "bc" and held["offline"]["steps"] == 2000
+
+
 def test_backbones_report_has_one_section_per_normalization(tmp_path):
     """The committed backbone caches hold isotropic rows and the rerun at the default (none): two sections, the
     default first, each with only its own trained rows (and 1-NN only where that normalization has rows)."""
