@@ -256,7 +256,7 @@ def test_online_section_pools_the_training_seeds(tmp_path):
 def test_online_section_shows_the_memory_weight_and_the_chosen_memory_term(tmp_path):
     cache = tmp_path / "grid.jsonl"
     rec = _online_record("mcnn_interp_holdout_td3bc", "mcnn", "td3bc", 0, [94.0, 0.6, 0.9], 0.9)
-    for point, w in zip(rec["curve"], [0.47, 0.08, 0.02]):
+    for point, w in zip(rec["curve"], [0.47, 0.08, 0.02], strict=True):
         point["w_eval_mean"] = w
     rec["memory_selection"] = {"k": 10, "lamda": 0.3}
     mlp = _online_record("mlp_td3bc", "mlp", "td3bc", 0, [100.0, 0.5, 0.5], 0.5)
