@@ -285,8 +285,11 @@ def test_holdout_selection_chooses_k_and_lambda_from_the_data_and_is_kept_for_a_
     saved = json.loads((tmp_path / "run" / "memory_selection.json").read_text())
     assert saved == chosen
     (tmp_path / "run" / "memory_selection.json").write_text(json.dumps({**saved, "k": 10, "lamda": 0.3}))
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")  # a checkpoint to resume: the saved choice is kept
     again = utils.select_memory_term(cfg, ds, tmp_path / "run")  # read back, not recomputed
     assert (again["k"], again["lamda"]) == (10, 0.3)
+    fresh = {**cfg, "checkpoint": {**cfg["checkpoint"], "resume": False}}  # not resuming: chosen afresh
+    assert utils.select_memory_term(fresh, ds, tmp_path / "run") == chosen
     env = utils.make_env(ds.task)
     try:
         agent = utils.make_agent(cfg, ds, env.action_spec, again)

@@ -145,7 +145,7 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
         raise ValueError(f"Config key 'memory.select' is {select!r}; use one of {', '.join(MEMORY_SELECTIONS)}.")
     if select == "holdout":
         mem = cfg["memory"]
-        if actor != "mcnn" or clone != "network" or mem.get("builder") != "random" or float(mem.get("fraction")) != 1.0:
+        if actor != "mcnn" or clone != "network" or mem.get("builder") != "random" or mem.get("fraction") != 1.0:
             raise ValueError(
                 "Config key 'memory.select' is 'holdout', which chooses k and lambda for the interpolating variant: "
                 "it needs actor=mcnn, offline.clone=network and every point a memory (memory.builder=random, "
@@ -362,14 +362,15 @@ def select_memory_term(cfg: Mapping[str, Any], ds, run_dir: Path | None = None) 
     The offline recipe's :func:`holdout_table` does the work (leave-episodes-out folds, an MLP-BC network like
     this actor's trained on the other episodes for ``offline.steps`` steps, every candidate of the offline
     recipe's ``interp.ks`` x ``interp.lambdas`` scored by its held-out action error); no rollout is run and no
-    evaluation seed is read. The choice is written to ``run_dir/memory_selection.json`` and read back on a
-    resume (the actor must be built with the same ``k`` to load its checkpoint). Returns ``None`` for
-    ``memory.select=none``.
+    evaluation seed is read. The choice is written to ``run_dir/memory_selection.json`` and read back when the
+    run resumes a checkpoint there (the actor must be built with the same ``k`` to load it); a run that does
+    not resume chooses afresh. Returns ``None`` for ``memory.select=none``.
     """
     if (cfg["memory"].get("select") or "none") == "none":
         return None
     path = None if run_dir is None else Path(run_dir) / "memory_selection.json"
-    if path is not None and path.exists():
+    resuming = path is not None and bool(cfg["checkpoint"].get("resume")) and (path.parent / "checkpoint.pt").exists()
+    if resuming and path.exists():
         return json.loads(path.read_text())
     import yaml
 
