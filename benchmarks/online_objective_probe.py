@@ -45,11 +45,12 @@ def _fit_stats(agent, data) -> dict:
     """The deterministic action's MSE to the data; for a probabilistic actor the data's mean log-probability and
     the distribution's mean scale (of the distribution before any tanh or truncation)."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import ProbabilisticActor
 
     u = _utils()
     with torch.no_grad():
         out = {"bc_mse": float(u.behaviour_cloning_loss(agent.actor, data, step=10**9))}
-        if hasattr(agent.actor, "get_dist"):
+        if isinstance(agent.actor, ProbabilisticActor):  # not MCNNActor.get_dist, which says it is deterministic
             with set_exploration_type(ExplorationType.RANDOM):
                 dist = agent.actor.get_dist(data.select("observation").clone())
             out["log_prob_mean"] = float(dist.log_prob(data["action"]).mean())

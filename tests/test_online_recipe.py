@@ -320,11 +320,15 @@ def test_online_objective_probe_records_each_chunk(datasets_path, tmp_path):
     """benchmarks/online_objective_probe.py: BC steps, then the loss's own steps in chunks, one record each."""
     probe = _load("online_objective_probe", RECIPE.parents[1] / "benchmarks" / "online_objective_probe.py")
     out = tmp_path / "probe.json"
-    probe.main(["--task", "door-human", "--num-episodes", "3", "--rows", "mlp_tanh:iql", "--bc-steps", "10",
-                "--loss-steps", "20", "--chunk", "10", "--episodes", "1", "--out", str(out)])
+    probe.main(["--task", "door-human", "--num-episodes", "3", "--rows", "mlp_tanh:iql", "mcnn:td3bc", "--bc-steps",
+                "10", "--loss-steps", "20", "--chunk", "10", "--episodes", "1", "--out", str(out)])
     rows = json.loads(out.read_text())["rows"]
     recs = rows[0]["records"]
     assert [(r["phase"], r["grad_steps"]) for r in recs] == [("bc", 10), ("loss", 20), ("loss", 30)]
     assert all(math.isfinite(r[k]) for r in recs for k in ("normalized", "bc_mse", "log_prob_mean", "scale_mean"))
+    # a deterministic actor (the MCNN actor under TD3+BC) has no distribution to report
+    det = rows[1]["records"]
+    assert rows[1]["actor"] == "mcnn" and len(det) == 3 and "log_prob_mean" not in det[0]
+    assert all(math.isfinite(r["bc_mse"]) for r in det)
     with pytest.raises(SystemExit, match="actor:loss"):
         probe.main(["--rows", "mlp", "--out", str(out)])
