@@ -64,11 +64,14 @@ def _fit_stats(agent, data) -> dict:
 
 
 def probe(task: str, num_episodes: int | None, num_steps: int | None, actor: str, loss: str, *, seed: int,
-          bc_steps: int, loss_steps: int, chunk: int, episodes: int, eval_seed: int) -> dict:
+          bc_steps: int, loss_steps: int, chunk: int, episodes: int, eval_seed: int,
+          td3bc_alpha: float | None = None) -> dict:
     u = _utils()
     cfg = yaml.safe_load((ROOT / "recipes" / "mcnn_online" / "config.yaml").read_text())
     cfg.pop("hydra")
     cfg.update(task=task, num_episodes=num_episodes, num_steps=num_steps, actor=actor, loss=loss, seed=seed)
+    if td3bc_alpha is not None:  # TD3+BC's Q-term weight (0: behaviour cloning through the loss's actor term)
+        cfg["optim"]["td3bc_alpha"] = float(td3bc_alpha)
     u.validate_config(cfg)
     torch.manual_seed(seed)
     ds = u.offline.make_dataset(cfg)
@@ -99,7 +102,7 @@ def probe(task: str, num_episodes: int | None, num_steps: int | None, actor: str
     finally:
         env.close()
     return {"task": task, "num_episodes": num_episodes, "num_steps": num_steps, "actor": actor, "loss": loss,
-            "seed": seed, "episodes": episodes, "eval_seed": eval_seed, "records": records}
+            "td3bc_alpha": float(cfg["optim"]["td3bc_alpha"]), "seed": seed, "episodes": episodes, "eval_seed": eval_seed, "records": records}
 
 
 def main(argv=None) -> None:
@@ -117,6 +120,7 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--eval-seed", type=int, default=1000)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--td3bc-alpha", type=float, default=None, help="TD3+BC's alpha (default: the recipe's 2.5)")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "online_objective_probe.json")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -127,7 +131,7 @@ def main(argv=None) -> None:
             raise SystemExit(f"--rows: {row!r} is not actor:loss (e.g. mlp:td3bc).")
         rows.append(probe(args.task, args.num_episodes, args.num_steps, actor, loss, seed=args.seed,
                           bc_steps=args.bc_steps, loss_steps=args.loss_steps, chunk=args.chunk,
-                          episodes=args.episodes, eval_seed=args.eval_seed))
+                          episodes=args.episodes, eval_seed=args.eval_seed, td3bc_alpha=args.td3bc_alpha))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=2))
     for r in rows:
