@@ -205,6 +205,8 @@ def test_variant_action_errors_match_the_actor(data):
     with pytest.raises(ValueError, match=r"neighbours have shapes .*expected \(200, >= 4\)"):
         variant_action_errors(base, obs[200:], act[200:], q, held_act, ks=(1, 4), neighbours=(found[0][:, :1],
                                                                                                found[1][:, :1]))
+    with pytest.raises(ValueError, match="neighbour indices span .* the search was made among other memories"):
+        variant_action_errors(base, obs[200:210], act[200:210], q, held_act, ks=(1, 4), neighbours=found)
 
 
 # ----------------------------------------------------------------------------- a fast search backend in the bank

@@ -118,6 +118,12 @@ def variant_action_errors(
                 f"variant_action_errors: neighbours have shapes {tuple(idx.shape)}/{tuple(dist.shape)}; expected "
                 f"({observations.shape[0]}, >= {max(ks)}) each (one row per query, max(ks) nearest memories)."
             )
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= memory_observations.shape[0]):
+            raise ValueError(
+                f"variant_action_errors: neighbour indices span [{int(idx.min())}, {int(idx.max())}] but there are "
+                f"{memory_observations.shape[0]} memories: the search was made among other memories; search these "
+                "with nearest_memories."
+            )
         neighbours = scaler.normalize(memory_actions.to(memory_observations.dtype)[idx])  # as the bank stores them
         td = TensorDict({"observation": observations}, [observations.shape[0]])
         raw = actor.backbone(actor.observation_scaler(td)).get(blend.in_keys[2])
