@@ -102,7 +102,8 @@ def probe(task: str, num_episodes: int | None, num_steps: int | None, actor: str
     finally:
         env.close()
     return {"task": task, "num_episodes": num_episodes, "num_steps": num_steps, "actor": actor, "loss": loss,
-            "td3bc_alpha": float(cfg["optim"]["td3bc_alpha"]), "seed": seed, "episodes": episodes, "eval_seed": eval_seed, "records": records}
+            "td3bc_alpha": float(cfg["optim"]["td3bc_alpha"]), "seed": seed, "episodes": episodes,
+            "eval_seed": eval_seed, "records": records}
 
 
 def main(argv=None) -> None:

@@ -1412,6 +1412,7 @@ def _memory_weights(sums: list[dict]) -> str:
     seed's data chose (``memory.select=holdout``); ``-`` where the actor records none (MLP, probabilistic MCNN)."""
     w0 = [x.get("w_offline", math.nan) for x in sums]
     w1 = [x.get("w_last", math.nan) for x in sums]
+
     def mean(values: list[float]) -> str:
         values = [v for v in values if math.isfinite(v)]
         return f"{np.mean(values):.2f}" if values else "-"
