@@ -1152,6 +1152,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backbones grid: official 6x6x120 or small 4x4x72 minGPT trunk")
     p.add_argument("--diffusion-lr", type=float, default=None, help="backbones grid: diffusion lr (else the group's)")
     p.add_argument("--bet-lr", type=float, default=None, help="backbones grid: BeT lr (else the group's 5.5e-5)")
+    p.add_argument("--bet-batch", type=int, default=None,
+                   help="backbones grid: BeT windows per batch (else optim.batch_size, 256; each window trains all its tokens)")
     p.add_argument("--snapshots", type=int, default=4, help="backbones grid: validation snapshots per run")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--report-only", action="store_true")
@@ -1266,6 +1268,10 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                     over.update(SMALL_BET_TRUNK)
                 if args.bet_lr is not None:
                     over["optim.lr"] = args.bet_lr
+                if args.bet_batch is not None:
+                    if args.bet_batch < 1:
+                        raise ValueError(f"--bet-batch must be >= 1, got {args.bet_batch}.")
+                    over["optim.batch_size"] = args.bet_batch
             else:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
@@ -1311,7 +1317,8 @@ def run_backbone_job(job: dict) -> list[dict]:
     ds = _dataset(cfg)
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
     base.update(n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes, overrides=job["overrides"],
-                input_norm=cfg["network"]["input_norm"], lr=cfg["optim"]["lr"], val_episodes=job["val_episodes"])
+                input_norm=cfg["network"]["input_norm"], lr=cfg["optim"]["lr"], batch_size=int(cfg["optim"]["batch_size"]),
+                val_episodes=job["val_episodes"])
     torch.manual_seed(job["seed"])
     policy, loss, _ = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
     if loss is None:  # nn1
@@ -1527,7 +1534,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "")
     for r in bb:
         if r["method"] != "nn1":
             steps.setdefault("bet" if r["method"] in ("bet", "mcnn_bet", "bet_interp") else "diffusion", set()).add(
-                (r["steps"], r["lr"], _trunk(r)))
+                (r["steps"], r["lr"], r.get("batch_size", 256), _trunk(r)))
     lines = [f"## Backbones (diffusion and behaviour transformers){title_suffix}", "",
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
@@ -1543,13 +1550,13 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "")
              "(CORL's last and best). For the variants, lambda is chosen on the validation seeds from "
              f"[{', '.join(f'{x:g}' for x in INTERP_LAMBDAS)}] (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the "
              "last / the best network.",
-             "- Step budgets used (steps, lr, trunk): "
-             + "; ".join(f"{k}: " + ", ".join(f"{s} steps lr {lr:g}" + (f" trunk {tr}" if tr else "")
-                                              for s, lr, tr in sorted(v)) for k, v in steps.items())
+             "- Step budgets used (steps, lr, batch, trunk): "
+             + "; ".join(f"{k}: " + ", ".join(f"{s} steps lr {lr:g} batch {b}" + (f" trunk {tr}" if tr else "")
+                                              for s, lr, b, tr in sorted(v)) for k, v in steps.items())
              + ". Official: diffusion " + BB_OFFICIAL["diffusion"] + "; BeT " + BB_OFFICIAL["bet"]
              + ". These budgets are a small fraction of the official ones, so the backbone rows are far from converged; "
                "the trunk 4x4x72 is the small CPU trunk (Chi et al.'s BeT baseline), not the official 6x6x120.",
-             "- Measured training-step times (wall ms per batch-256 step in these runs, validation excluded, on the "
+             "- Measured training-step times (wall ms per step at the batch above, in these runs, validation excluded, on the "
              "loaded machine): " + ", ".join(
                  f"{BB_LABEL[m]} {_fmt(_mean(by_m, 'step_ms'), 0)}" for m in BACKBONE_GRID_METHODS
                  if (by_m := [r for r in bb if r['method'] == m and r.get('step_ms')])) + ".",

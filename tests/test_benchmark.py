@@ -301,3 +301,19 @@ def test_backbones_report_has_one_section_per_normalization(tmp_path):
     assert "network input `none`" in default and "`isotropic`" not in default.split("\n- Eval", 1)[0]
     rows = [line for line in default.splitlines() if line.startswith("| ") and "main grid" not in line]
     assert rows and all(line.startswith("| door-expert | 10 demos") for line in rows[1:]), rows[:3]
+
+
+def test_bet_batch_flag_reaches_the_recipe_config_and_the_key():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "bet",
+            "diffusion_bc", "--seeds", "0", "--bet-trunk", "small"]
+    plain = benchmark._jobs(parse(cell))
+    small = benchmark._jobs(parse([*cell, "--bet-batch", "64"]))
+    bet, diff = (next(j for j in small if j["method"] == m) for m in ("bet", "diffusion_bc"))
+    assert bet["overrides"]["optim.batch_size"] == 64 and "optim.batch_size" not in diff["overrides"]
+    assert benchmark._backbone_cfg(bet)["optim"]["batch_size"] == 64
+    assert benchmark._backbone_cfg(diff)["optim"]["batch_size"] == 256
+    plain_bet = next(j for j in plain if j["method"] == "bet")
+    assert plain_bet["key"] != bet["key"] and "optim.batch_size" not in plain_bet["overrides"]
+    with pytest.raises(ValueError, match="--bet-batch"):
+        benchmark._jobs(parse([*cell, "--bet-batch", "0"]))
