@@ -1183,7 +1183,7 @@ def main(argv=None) -> None:
     rows = [json.loads(line) for line in args.cache.read_text().splitlines()] if args.cache.exists() else []
     if not args.report_only:
         done = {r.get("job_key", r["key"]) for r in rows}
-        todo = [j for j in _jobs(args) if j["key"] not in done]
+        todo = _share_bet_training([j for j in _jobs(args) if j["key"] not in done])
         if args.limit is not None:
             todo = todo[: args.limit]
         log.info("%d jobs to run (%d cached rows)", len(todo), len(rows))
@@ -1211,6 +1211,24 @@ def main(argv=None) -> None:
                 seen.add(r["key"])
                 rows.append(r)
     write_report(rows, args.out, command, args)
+
+
+def _share_bet_training(todo: list[dict]) -> list[dict]:
+    """Folds each ``bet_interp`` job into the ``bet`` job of the same cell, seed and budget when both are to run.
+
+    Both train the same network (``make_backbone_policy`` builds the same BeT and loss for either), so the
+    ``bet`` job trains once and scores both rows; a ``bet_interp`` whose ``bet`` is cached runs on its own.
+    """
+    def sibling(key: str) -> str:
+        return json.dumps({**json.loads(key), "method": "bet_interp"}, sort_keys=True)
+
+    keys = {j["key"] for j in todo if j["grid"] == "backbones" and j["method"] == "bet_interp"}
+    folded = set()
+    for j in todo:
+        if j["grid"] == "backbones" and j["method"] == "bet" and sibling(j["key"]) in keys:
+            j["variant_key"] = sibling(j["key"])
+            folded.add(j["variant_key"])
+    return [j for j in todo if j["key"] not in folded]
 
 
 def _run(job: dict) -> list[dict]:
@@ -1340,7 +1358,24 @@ def run_backbone_job(job: dict) -> list[dict]:
                                  eval_fn=eval_fn, eval_interval=int(cfg["select"]["interval"]), resume=False,
                                  **utils.backbone_optimizer(cfg, job["method"]))
     step_ms = 1000 * (time.perf_counter() - t_train - spent[0]) / job["steps"]
-    variant = job["method"] in utils.INTERP_BACKBONE_METHODS
+    trained = {k: v.clone() for k, v in policy.state_dict().items()}
+    train_seconds = time.perf_counter() - t_train
+    shared = {"step_ms": step_ms, "history": history, "train_seconds": train_seconds}
+    rows = [{**base, "method": job["method"], **_score_backbone(job["method"], policy, ds, cfg, job, snapshots, val),
+             **shared, "seconds": time.perf_counter() - t0}]
+    if job.get("variant_key"):  # bet_interp trains the same BeT as bet (same seed, config and loss): score it here
+        policy.load_state_dict(trained)
+        rows.append({**base, "key": job["variant_key"], "method": "bet_interp", "trained_with": job["key"],
+                     **_score_backbone("bet_interp", policy, ds, cfg, job, snapshots, val), **shared,
+                     "seconds": time.perf_counter() - t0})
+    return rows
+
+
+def _score_backbone(method: str, policy, ds, cfg: dict, job: dict, snapshots, val: dict) -> dict:
+    """``method``'s last and best-on-validation scores from a trained ``policy`` and its validated snapshots."""
+    import utils
+
+    variant = method in utils.INTERP_BACKBONE_METHODS
     last_extra = {}
     if variant:  # the last step's network, lambda chosen on the validation seeds
         table = utils.rollout_variant_table(policy, ds, cfg)
@@ -1355,17 +1390,16 @@ def run_backbone_job(job: dict) -> list[dict]:
     last = {**utils.summarize(result), **diag}
     if variant and last_policy is policy:
         utils.backbone_variant(policy, ds, cfg, lamda=utils.NETWORK_ONLY)
-    best_policy, selection = utils.select_policy(job["method"], policy, ds, cfg, job["seed"], snapshots, val)
+    best_policy, selection = utils.select_policy(method, policy, ds, cfg, job["seed"], snapshots, val)
     chosen = selection["chosen"]
     if chosen["step"] == job["steps"] and (not variant or chosen.get("lamda") == last_extra.get("lamda")):
         best = {k: last[k] for k in last}  # the same weights (and lambda), reseeded: the same episodes
     else:
         r, d = utils.run_eval(best_policy, ds, job["episodes"], EVAL_SEED)
         best = {**utils.summarize(r), **d}
-    return [{**base, "method": job["method"], **last, **last_extra, "best": best, "best_step": chosen["step"],
-             "best_lamda": chosen.get("lamda"), "validation": {str(k): v for k, v in val.items()},
-             "selection": {k: v for k, v in selection.items() if k != "chosen"}, "step_ms": step_ms,
-             "history": history, "train_seconds": time.perf_counter() - t_train, "seconds": time.perf_counter() - t0}]
+    return {**last, **last_extra, "best": best, "best_step": chosen["step"], "best_lamda": chosen.get("lamda"),
+            "validation": {str(k): v for k, v in val.items()},
+            "selection": {k: v for k, v in selection.items() if k != "chosen"}}
 
 
 BB_LABEL = {"nn1": "1-NN", "diffusion_bc": "Diffusion-BC (eps)", "diffusion_bc_x0": "Diffusion-BC (x0)",

@@ -317,3 +317,39 @@ def test_bet_batch_flag_reaches_the_recipe_config_and_the_key():
     assert plain_bet["key"] != bet["key"] and "optim.batch_size" not in plain_bet["overrides"]
     with pytest.raises(ValueError, match="--bet-batch"):
         benchmark._jobs(parse([*cell, "--bet-batch", "0"]))
+
+
+def test_bet_interp_is_folded_into_the_bet_job_of_the_same_seed():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "bet", "bet_interp",
+            "mcnn_bet", "--seeds", "0", "1", "--bet-trunk", "small"]
+    jobs = benchmark._jobs(parse(cell))
+    todo = benchmark._share_bet_training(list(jobs))
+    assert sorted(j["method"] for j in todo) == ["bet", "bet", "mcnn_bet", "mcnn_bet"]
+    by_seed = {j["seed"]: j for j in todo if j["method"] == "bet"}
+    interp = {j["seed"]: j["key"] for j in jobs if j["method"] == "bet_interp"}
+    assert {s: j["variant_key"] for s, j in by_seed.items()} == interp  # each bet scores its own seed's variant
+    # a bet already cached: its bet_interp runs on its own
+    alone = benchmark._share_bet_training([j for j in jobs if not (j["method"] == "bet" and j["seed"] == 0)])
+    assert [j["seed"] for j in alone if j["method"] == "bet_interp"] == [0]
+    assert "variant_key" not in next(j for j in alone if j["method"] == "bet_interp")
+
+
+@pytest.mark.slow
+def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
+    parse = benchmark.build_parser().parse_args
+    args = parse(["--grid", "backbones", "--tasks", "door-human", "--num-episodes", "3", "--methods", "bet",
+                  "bet_interp", "--seeds", "0", "--bet-steps", "16", "--adroit-episodes", "1", "--val-episodes", "1",
+                  "--snapshots", "2", "--bet-batch", "16"])
+    jobs = benchmark._jobs(args)
+    for j in jobs:  # a tiny trunk, 3 window tokens, 8 bins
+        j["overrides"].update({"backbone.n_layer": 1, "backbone.n_head": 2, "backbone.n_embd": 16,
+                               "backbone.window": 3, "backbone.num_bins": 8, "backbone.kmeans_iters": 5})
+    bet, interp = (next(j for j in jobs if j["method"] == m) for m in ("bet", "bet_interp"))
+    separate = benchmark.run_backbone_job(dict(interp))[0]
+    (shared_job,) = benchmark._share_bet_training([dict(bet), dict(interp)])
+    shared = benchmark.run_backbone_job(shared_job)
+    assert [r["method"] for r in shared] == ["bet", "bet_interp"] and shared[1]["key"] == interp["key"]
+    for k in ("normalized_per_episode", "lamda", "best_step", "best_lamda", "validation", "validation_variant"):
+        assert shared[1][k] == separate[k], k
+    assert shared[1]["best"]["normalized_per_episode"] == separate["best"]["normalized_per_episode"]

@@ -181,3 +181,19 @@ def test_hydra_groups_compose_and_the_default_is_unchanged():
         utils.validate_config(cfg)
     with pytest.raises(ValueError, match="'backbone.windows' is not a setting of backbone 'bet'"):
         utils.validate_config(typo)
+
+
+def test_bet_and_bet_interp_train_the_same_network(datasets_path, tmp_path):
+    """What lets the benchmark train one BeT for both rows: the same seed gives the same weights after training."""
+    cfg = _cfg(tmp_path, "bet")
+    ds = utils.make_dataset(cfg)
+    weights = []
+    for method in ("bet", "bet_interp"):
+        torch.manual_seed(0)
+        policy, loss, _ = utils.make_policy(method, ds, {**cfg, "method": method}, seed=0)
+        utils.train_policy(policy, loss, utils.make_replay_buffer(ds, cfg, method), steps=6, lr=1e-3, progress=False,
+                           **utils.backbone_optimizer(cfg, method))
+        weights.append(policy.state_dict())
+    assert weights[0].keys() == weights[1].keys()
+    for k in weights[0]:
+        assert torch.equal(weights[0][k], weights[1][k]), k
