@@ -756,12 +756,14 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             lines.append("")
     if bb:  # one section per network input normalization (the recipe default first); 1-NN trains nothing: in each
         default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
-        norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] != "nn1"},
+        # rows that read no normalization (1-NN, TorchRL's DiffusionActor) join every section that has their cell
+        shared = ("nn1", *RAW_INPUT_METHODS)
+        norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] not in shared},
                        key=lambda n: (n != default_norm, n))
         for norm in norms or ["isotropic"]:
-            trained = [r for r in bb if r["method"] != "nn1" and r.get("input_norm", "isotropic") == norm]
+            trained = [r for r in bb if r["method"] not in shared and r.get("input_norm", "isotropic") == norm]
             cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
-            rows = [r for r in bb if r["method"] == "nn1" and json.dumps(r["cell"], sort_keys=True) in cells_here]
+            rows = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here]
             rows += trained
             lines += _backbones_section(rows, main, title_suffix="" if norm == default_norm else
                                         f" (network input {norm}, not the recipe's default)")
@@ -1256,6 +1258,7 @@ class _Serial:
 # ----------------------------------------------------------------------------- backbones grid (issue 10)
 BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
                          "bet_interp", "torchrl_diffusion")
+RAW_INPUT_METHODS = ("torchrl_diffusion",)  # as shipped: no input normalization, so not keyed or reported by one
 SMALL_BET_TRUNK = {"backbone.n_layer": 4, "backbone.n_head": 4, "backbone.n_embd": 72}  # Chi et al.'s BeT baseline
 
 
@@ -1294,8 +1297,10 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
                     over["optim.lr"] = args.diffusion_lr
+            # TorchRL's DiffusionActor reads the raw observation whatever the setting: one row serves every norm
             jobs.append(dict(grid="backbones", cell=cell, method=method, seed=seed, episodes=episodes, overrides=over,
-                             steps=steps, snapshots=args.snapshots, input_norm=key_norm))
+                             steps=steps, snapshots=args.snapshots,
+                             input_norm=None if method in RAW_INPUT_METHODS else key_norm))
     return jobs
 
 
@@ -1573,7 +1578,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "")
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
              "`benchmarks/results/backbones.jsonl`, resumable). Every method is the recipe's "
              "(`recipes/mcnn_offline/train.py method=... backbone=diffusion|bet`), network input "
-             f"{', '.join(f'`{n}`' for n in sorted({r.get('input_norm', 'isotropic') for r in bb if r['method'] != 'nn1'}))} (memories "
+             f"{', '.join(f'`{n}`' for n in sorted({r.get('input_norm', 'isotropic') for r in bb if r['method'] not in ('nn1', *RAW_INPUT_METHODS)}))} (TorchRL's DiffusionActor: the raw observation, as shipped; memories "
              "searched z-scored), trained and evaluated on the CPU with 1 torch thread per job, `nice -n 5`, on the shared 2-core "
              "machine while other jobs ran (load average 7-10), so wall times are several times an idle machine's.", "",
              f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "

@@ -288,8 +288,9 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
 
 
 def test_backbones_report_has_one_section_per_normalization(tmp_path):
-    """The committed backbone caches hold isotropic rows and the rerun at the default (none): two sections, the
-    default first, each with only its own trained rows (and 1-NN only where that normalization has rows)."""
+    """The committed backbone caches hold isotropic rows and reruns at the default (none): two sections, the
+    default first, each with only its own trained rows, plus the rows that read no normalization (1-NN, TorchRL's
+    DiffusionActor on the raw observation) in the cells that have trained rows of that normalization."""
     out = tmp_path / "results.md"
     benchmark.main(["--report-only", "--out", str(out)])
     text = out.read_text()
@@ -299,8 +300,25 @@ def test_backbones_report_has_one_section_per_normalization(tmp_path):
                      "default)"]
     default = text.split(heads[0] + "\n", 1)[1].split(heads[1], 1)[0]
     assert "network input `none`" in default and "`isotropic`" not in default.split("\n- Eval", 1)[0]
-    rows = [line for line in default.splitlines() if line.startswith("| ") and "main grid" not in line]
-    assert rows and all(line.startswith("| door-expert | 10 demos") for line in rows[1:]), rows[:3]
+    bb = [json.loads(line) for p in sorted((ROOT / "benchmarks" / "results").glob("backbones*.jsonl"))
+          for line in p.read_text().splitlines()]
+    none_cells = {" | ".join(benchmark._cell_name(r["cell"])) for r in bb if r.get("input_norm") == "none"}
+    raw_cells = {" | ".join(benchmark._cell_name(r["cell"])) for r in bb if r["method"] == "torchrl_diffusion"}
+    rows = [line for line in default.splitlines() if line.startswith("| ") and "main grid" not in line][2:]
+    assert rows and {" | ".join(line.split(" | ")[:2])[2:] for line in rows} == none_cells
+    torchrl = {" | ".join(line.split(" | ")[:2])[2:] for line in rows if "TorchRL DiffusionActor" in line}
+    assert torchrl == none_cells & raw_cells
+
+
+def test_torchrl_diffusion_jobs_are_not_keyed_by_the_input_normalization():
+    """TorchRL's DiffusionActor reads the raw observation: a rerun at another normalization reuses its rows."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "torchrl_diffusion",
+            "diffusion_bc", "--seeds", "0"]
+    keys = {norm: {j["method"]: j["key"] for j in benchmark._jobs(parse([*cell, "--input-norm", norm]))}
+            for norm in ("none", "isotropic", "zscore")}
+    assert len({k["torchrl_diffusion"] for k in keys.values()}) == 1 and '"input_norm"' not in keys["none"]["torchrl_diffusion"]
+    assert len({k["diffusion_bc"] for k in keys.values()}) == 3
 
 
 def test_bet_batch_flag_reaches_the_recipe_config_and_the_key():
