@@ -766,7 +766,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             rows = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here]
             rows += trained
             lines += _backbones_section(rows, main, title_suffix="" if norm == default_norm else
-                                        f" (network input {norm}, not the recipe's default)")
+                                        f" (network input {norm}, not the recipe's default)",
+                                        mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm])
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
@@ -1557,8 +1558,13 @@ def _online_section(cache: Path) -> list[str]:
     return lines
 
 
-def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "") -> list[str]:
-    """Diffusion and BeT backbones (issue 10): last and best-on-validation scores, targets, beside the MLP rows."""
+def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
+                       mlp_rows: list[dict] | None = None) -> list[str]:
+    """Diffusion and BeT backbones (issue 10): last and best-on-validation scores, targets, beside the MLP rows.
+
+    ``mlp_rows``: MLP-BC's last-step rows at this section's input normalization (norms and select grids), shown
+    beside the main grid's rows (which z-score the input).
+    """
     cells, by = _group(bb)
     _, main_by = _group(main)
     planned = [json.dumps(c, sort_keys=True) for c in _backbone_cells()]
@@ -1629,6 +1635,14 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "")
                 f"{best_cell} | {', '.join(_fmt(x) for x in s['per_seed'])} | {per_best} | {succ} | "
                 f"{_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {lam} | "
                 f"{_fmt(_mean(rs, 'step_ms'), 0)} |")
+        same = sorted((r for r in mlp_rows or [] if json.dumps(r["cell"], sort_keys=True) == c),
+                      key=lambda r: r["seed"])
+        if same:  # MLP-BC reading the same input as the backbones above
+            s = _stats(_prefix(same, n_eval))
+            lines.append(
+                f"| {task} | {size} | MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid, first "
+                f"{n_eval} episodes) | {same[0]['steps']} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | – | "
+                f"{', '.join(_fmt(x) for x in s['per_seed'])} | – | {_fmt(100 * s['success'], 0)}% | – | – | – | – | – | – |")
         for m in ("mlp_bc", "mcnn", "mcnn_interp"):  # the existing MLP rows of the cell, same first eval episodes
             rs = sorted(main_by.get((c, m), []), key=lambda r: r["seed"])
             if rs:

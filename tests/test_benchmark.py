@@ -308,6 +308,10 @@ def test_backbones_report_has_one_section_per_normalization(tmp_path):
     assert rows and {" | ".join(line.split(" | ")[:2])[2:] for line in rows} == none_cells
     torchrl = {" | ".join(line.split(" | ")[:2])[2:] for line in rows if "TorchRL DiffusionActor" in line}
     assert torchrl == none_cells & raw_cells
+    # MLP-BC reading the same input (`none`) as the section's backbones, beside the main grid's z-scored rows
+    mlp = [line for line in rows if "MLP-BC (input none, last step" in line]
+    assert any(line.startswith("| door-expert | 10 demos") for line in mlp)
+    assert not [line for line in rows if "MLP-BC (input isotropic" in line]
 
 
 def test_torchrl_diffusion_jobs_are_not_keyed_by_the_input_normalization():
