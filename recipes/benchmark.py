@@ -6,7 +6,8 @@
     python recipes/benchmark.py --quick                          # a small grid for trying things
     python recipes/benchmark.py --report-only                    # rewrite docs/results.md from the cache
     python recipes/benchmark.py --grid backbones --tasks door-expert --num-episodes 10 --seeds 0 \
-        --diffusion-steps 5000 --bet-steps 10000 --bet-trunk small --bet-lr 1e-3 --bet-batch 64 --adroit-episodes 50 --workers 2
+        --diffusion-steps 5000 --bet-steps 10000 --bet-trunk small --bet-lr 1e-3 --bet-batch 64 \
+        --adroit-episodes 50 --workers 2
 
 Every finished job is appended to a JSONL cache (``benchmarks/results/grid.jsonl`` by default),
 so an interrupted run continues where it stopped and the report is rebuilt from what is there.
