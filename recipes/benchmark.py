@@ -35,6 +35,7 @@ at its strongest normalization, not only at the recipe's default.
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.metadata as md
 import json
 import logging
@@ -1365,7 +1366,8 @@ def run_backbone_job(job: dict) -> list[dict]:
                                  eval_fn=eval_fn, eval_interval=int(cfg["select"]["interval"]), resume=False,
                                  **utils.backbone_optimizer(cfg, job["method"]))
     step_ms = 1000 * (time.perf_counter() - t_train - spent[0]) / job["steps"]
-    trained = {k: v.clone() for k, v in policy.state_dict().items()}
+    # the last weights, to score bet_interp from them after bet's best snapshot is loaded (extra state included)
+    trained = copy.deepcopy(policy.state_dict()) if job.get("variant_key") else None
     train_seconds = time.perf_counter() - t_train
     shared = {"step_ms": step_ms, "history": history, "train_seconds": train_seconds}
     rows = [{**base, "method": job["method"], **_score_backbone(job["method"], policy, ds, cfg, job, snapshots, val),

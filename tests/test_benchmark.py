@@ -375,3 +375,7 @@ def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
     for k in ("normalized_per_episode", "lamda", "best_step", "best_lamda", "validation", "validation_variant"):
         assert shared[1][k] == separate[k], k
     assert shared[1]["best"]["normalized_per_episode"] == separate["best"]["normalized_per_episode"]
+    # a job whose actor saves extra state (the MCNN+BeT blend's k) runs through the same path
+    mcnn = dict(bet, method="mcnn_bet", key=bet["key"].replace('"bet"', '"mcnn_bet"'))
+    (row,) = benchmark.run_backbone_job(mcnn)
+    assert row["method"] == "mcnn_bet" and math.isfinite(row["normalized_mean"])
