@@ -765,9 +765,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         for norm in norms or ["isotropic"]:
             trained = [r for r in bb if r["method"] not in shared and r.get("input_norm", "isotropic") == norm]
             cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
-            rows = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here]
-            rows += trained
-            lines += _backbones_section(rows, main, title_suffix="" if norm == default_norm else
+            section = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here]
+            section += trained
+            lines += _backbones_section(section, main, title_suffix="" if norm == default_norm else
                                         f" (network input {norm}, not the recipe's default)",
                                         mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm])
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
@@ -1638,20 +1638,19 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 f"{best_cell} | {', '.join(_fmt(x) for x in s['per_seed'])} | {per_best} | {succ} | "
                 f"{_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {lam} | "
                 f"{_fmt(_mean(rs, 'step_ms'), 0)} |")
+        # MLP-BC reading the same input as the backbones above (norms/select grids), then the main grid's MLP rows;
+        # all cut to the same first eval episodes
         same = sorted((r for r in mlp_rows or [] if json.dumps(r["cell"], sort_keys=True) == c),
                       key=lambda r: r["seed"])
-        if same:  # MLP-BC reading the same input as the backbones above
-            s = _stats(_prefix(same, n_eval))
-            lines.append(
-                f"| {task} | {size} | MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid, first "
-                f"{n_eval} episodes) | {same[0]['steps']} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | – | "
-                f"{', '.join(_fmt(x) for x in s['per_seed'])} | – | {_fmt(100 * s['success'], 0)}% | – | – | – | – | – | – |")
-        for m in ("mlp_bc", "mcnn", "mcnn_interp"):  # the existing MLP rows of the cell, same first eval episodes
-            rs = sorted(main_by.get((c, m), []), key=lambda r: r["seed"])
+        mlp = [(f"MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid, first {n_eval} episodes)", same)
+               ] if same else []
+        mlp += [(f"{METHOD_LABEL[m]} (main grid, first {n_eval} episodes)",
+                 sorted(main_by.get((c, m), []), key=lambda r: r["seed"])) for m in ("mlp_bc", "mcnn", "mcnn_interp")]
+        for label, rs in mlp:
             if rs:
                 s = _stats(_prefix(rs, n_eval))
                 lines.append(
-                    f"| {task} | {size} | {METHOD_LABEL[m]} (main grid, first {n_eval} episodes) | {rs[0]['steps']} | "
+                    f"| {task} | {size} | {label} | {rs[0]['steps']} | "
                     f"{_fmt(s['mean'])} ± {_fmt(s['se'])} | – | {', '.join(_fmt(x) for x in s['per_seed'])} | – | "
                     f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | "
                     f"{_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | – | – |")
