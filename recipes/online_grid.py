@@ -101,6 +101,9 @@ def row_config(name: str, args) -> dict:
     tag += f"-{args.offline_objective}-in{args.network_input_norm}"
     if args.td3bc_alpha != DEFAULT_TD3BC_ALPHA:  # the default keeps the folders of the rows run before the option
         tag += f"-alpha{args.td3bc_alpha:g}"
+    if args.actor_warmup:  # likewise: 0, the recipe's default, keeps the earlier folders
+        tag += f"-warmup{args.actor_warmup}"
+    cfg["online"]["actor_warmup"] = args.actor_warmup
     cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
 
@@ -119,7 +122,8 @@ def budget(args) -> dict:
             "offline_steps": args.offline_steps, "frames": args.frames, "utd": args.utd,
             "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes,
             "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm,
-            **({} if args.td3bc_alpha == DEFAULT_TD3BC_ALPHA else {"td3bc_alpha": args.td3bc_alpha})}
+            **({} if args.td3bc_alpha == DEFAULT_TD3BC_ALPHA else {"td3bc_alpha": args.td3bc_alpha}),
+            **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {})}
 
 
 def read_cache(path: Path) -> list[dict]:
@@ -232,6 +236,8 @@ def main(argv=None) -> None:
                    help="every actor's network input (recipe network.input_norm)")
     p.add_argument("--td3bc-alpha", type=float, default=DEFAULT_TD3BC_ALPHA,
                    help="TD3+BC's alpha (recipe optim.td3bc_alpha): the weight of the Q term against the BC term")
+    p.add_argument("--actor-warmup", type=int, default=0,
+                   help="recipe online.actor_warmup: online env steps whose updates train only the critics")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)

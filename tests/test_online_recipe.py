@@ -113,6 +113,50 @@ def test_a_non_finite_loss_names_its_terms(datasets_path, tmp_path, objective):
         utils.update(agent, cfg, batch, 2, objective=objective)
 
 
+@pytest.mark.parametrize(("actor", "loss"), [("mcnn", "td3bc"), ("mlp_tanh", "sac")])
+def test_actor_warmup_steps_train_the_critics_alone(datasets_path, tmp_path, actor, loss):
+    """``train_actor=False`` (``online.actor_warmup``): the critics move, the actor (and SAC's temperature) keep
+    their weights; the next step with the actor trained moves it."""
+    cfg = _cfg(tmp_path, actor=actor, loss=loss)
+    agent, rb = _agent(cfg)
+    batch = rb.sample(64)
+    state = {k: v.clone() for k, v in agent.loss.state_dict().items()}
+    frozen = [k for k in state if k.startswith("actor_network_params") or k.endswith("log_alpha")]
+    critic = [k for k in state if "qvalue_network_params" in k]
+    assert frozen and critic
+    for step in range(1, 5):
+        utils.update(agent, cfg, batch, step, train_actor=False)
+    after = agent.loss.state_dict()
+    assert all(torch.equal(after[k], state[k]) for k in frozen)
+    assert any(not torch.equal(after[k], state[k]) for k in critic)
+    utils.update(agent, cfg, batch, 6)  # a TD3 policy-delay step (6 % 2 == 0) with the actor trained
+    after = agent.loss.state_dict()
+    assert any(not torch.equal(after[k], state[k]) for k in frozen if "actor_network_params" in k)
+
+
+def test_actor_warmup_keeps_the_actor_through_the_first_batches(datasets_path, tmp_path):
+    """With ``online.actor_warmup`` covering the whole online phase, the actor ends with its offline weights, and
+    the critics do not; the run's counters are those of a run without the warm-up."""
+    cfg = _cfg(tmp_path, actor="mlp", loss="td3bc", online={"actor_warmup": 400})
+    ds = utils.offline.make_dataset(cfg)
+    rb = utils.make_replay_buffer(cfg, utils.make_offline_buffer(cfg, ds))
+    env = utils.make_env(ds.task)
+    agent = utils.make_agent(cfg, ds, env.action_spec)
+    env.close()
+    snapshot = {}
+
+    def eval_fn(frames, grad_steps):
+        snapshot[frames] = {k: v.clone() for k, v in agent.loss.state_dict().items()}
+        return {"normalized_mean": 0.0, "success_rate": 0.0}
+
+    counters, _ = utils.fine_tune(cfg, ds, agent, rb, run_dir=None, eval_fn=eval_fn)
+    assert counters == {"offline_steps": 50, "grad_steps": 50 + 2 * 25, "frames": 400, "batches": 2}
+    start, end = snapshot[0], snapshot[400]
+    actor = [k for k in start if k.startswith("actor_network_params")]  # the target actor still follows it
+    assert actor and all(torch.equal(end[k], start[k]) for k in actor), [k for k in actor if not torch.equal(end[k], start[k])]
+    assert any(not torch.equal(end[k], start[k]) for k in start if "qvalue_network_params" in k)
+
+
 def _weights(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items() if isinstance(v, torch.Tensor)}
 
@@ -217,6 +261,7 @@ def test_offline_and_online_batches_concatenate(datasets_path, tmp_path):
         (("memory", "select"), "rollout", "'memory.select'"),
         (("memory", "select"), "holdout", "'memory.select' is 'holdout'.*offline.clone=blend"),
         (("memory", "k"), 0, "'memory.k'"),
+        (("online", "actor_warmup"), -200, "'online.actor_warmup'"),
         (("network", "num_cells"), [0], "'network.num_cells'"),
         ("device", "tpu", "'device'"),
     ],

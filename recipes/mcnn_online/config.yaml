@@ -68,6 +68,8 @@ online:
   utd: 1.0                # gradient steps per env step (torchrl's sota offline_to_online: 64 per 1000 = 0.064)
   offline_fraction: 0.5   # offline share of each batch at online step 0
   anneal_frames: 20000    # ... decayed linearly to 0 over this many env steps (0: kept fixed)
+  actor_warmup: 0         # env steps during which the updates train only the critics (the actor keeps its
+                          # offline weights while the critics see its own exploration); 0: from the first batch
   capacity: 1000000
   exploration_sigma: 0.1  # td3bc: additive Gaussian noise (torchrl AdditiveGaussianModule); iql/sac sample
 

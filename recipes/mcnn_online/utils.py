@@ -155,6 +155,8 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     chk(cfg, "online.frames", minimum=0, what=" (env steps of the online phase)")
     chk(cfg, "online.frames_per_batch", minimum=1)
     chk(cfg, "online.anneal_frames", minimum=0, what=" (0: keep the offline fraction fixed)")
+    chk(cfg, "online.actor_warmup", minimum=0, optional=True,
+        what=" (online env steps whose updates train the critics alone; 0: the actor from the first batch)")
     chk(cfg, "online.capacity", minimum=1)
     chk(cfg, "optim.batch_size", minimum=1)
     chk(cfg, "optim.policy_delay", minimum=1)
@@ -546,7 +548,7 @@ def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int, clone: str =
 
 
 def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: int,
-           objective: str = "loss", clone: str = "blend") -> dict[str, float]:
+           objective: str = "loss", clone: str = "blend", train_actor: bool = True) -> dict[str, float]:
     """One gradient step on ``batch`` (step ``step`` counts from 1 across both phases).
 
     TD3+BC updates the actor and the target networks every ``optim.policy_delay`` steps (TD3's delay);
@@ -554,7 +556,9 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     the actor term), so one backward of their sum and one Adam step is the sum of separate updates.
     With ``objective="bc"`` (the offline phase's ``offline.objective``) the actor term is
     :func:`behaviour_cloning_loss` instead of the loss's actor term (and SAC's temperature is not trained),
-    every step; the critics are trained by the loss's critic terms as usual.
+    every step; the critics are trained by the loss's critic terms as usual. With ``train_actor=False``
+    (the online phase's ``online.actor_warmup``) only the critic terms are trained: the actor (and SAC's
+    temperature) keep their weights, and the target networks follow as usual.
     """
     out = agent.loss(batch)
     terms = list(_LOSS_TERMS[cfg["loss"]])
@@ -563,6 +567,8 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     if objective == "bc":
         terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
         values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step, clone=clone)
+    elif not train_actor:
+        terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
     elif not actor_step:
         terms.remove("loss_actor")
     parts = {**{t: out[t] for t in terms}, **values}
@@ -718,6 +724,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
     off_objective = cfg["offline"]["objective"]
     off_clone = cfg["offline"].get("clone", "blend")
     fpb, utd = int(cfg["online"]["frames_per_batch"]), float(cfg["online"]["utd"])
+    warmup = int(cfg["online"].get("actor_warmup", 0) or 0)  # online frames whose updates train the critics alone
     eval_interval, ckpt_interval = int(cfg["eval"]["interval"]), int(cfg["checkpoint"]["interval"])
     off_ckpt = int(cfg["checkpoint"].get("offline_interval", 0) or 0)
     t0 = time.perf_counter()
@@ -771,9 +778,11 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                             stats.update(grow_memories(agent, batch))
                         counters["frames"] += batch.numel()
                         counters["batches"] += 1
+                        train_actor = counters["frames"] > warmup  # after the batch that crosses the warm-up
                         for _ in range(n_updates):
                             counters["grad_steps"] += 1
-                            values = update(agent, cfg, sample(rb, cfg, counters["frames"]), counters["grad_steps"])
+                            values = update(agent, cfg, sample(rb, cfg, counters["frames"]), counters["grad_steps"],
+                                            train_actor=train_actor)
                         if agent.schedule is not None:
                             stats["lamda"] = agent.schedule.step()
                         bar.update(batch.numel())
