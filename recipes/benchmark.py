@@ -1551,7 +1551,10 @@ def _online_section(cache: Path) -> list[str]:
         if dips:
             parts.append(f"dip minus offline score (seed mean): {', '.join(dips)}")
         frames = b["frames"]
-        targets.append(f"- {b['task']} ({frames} online steps, offline objective {b.get('offline_objective')}, "
+        extra = "".join(f", {label} {b[key]:g}" for key, label in (("td3bc_alpha", "TD3+BC alpha"),
+                                                                      ("actor_warmup", "actor warm-up"))
+                        if key in b)  # the optional budget keys, so that no two budgets read the same
+        targets.append(f"- {b['task']} ({frames} online steps, offline objective {b.get('offline_objective')}{extra}, "
                        f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}): " + "; ".join(parts) + ".")
     lines += ["Targets (the MCNN actor ends above the MLP actor under the same loss on at least 2 of 3 tasks; its dip",
               "is at most 5 points below its offline score on every task), per budget, from the rows above:", "",

@@ -168,11 +168,12 @@ def run_grid(args) -> None:
 
 def summarize_row(record: dict) -> dict:
     """Offline score (online step 0), the dip (the lowest score at the online evaluations within the first 20% of
-    the online steps, or the first evaluation interval when that is longer), the last evaluation's score, and
-    the first online step at >= 80 normalized (None when never reached)."""
+    the online steps, or the first evaluation interval when that is longer, counted from the end of the actor
+    warm-up: the actor does not move before it), the last evaluation's score, and the first online step at >= 80
+    normalized (None when never reached)."""
     curve = sorted(record["curve"], key=lambda r: r["frames"])
     frames = record["budget"]["frames"]
-    window = max(0.2 * frames, record["budget"]["eval_interval"])
+    window = record["budget"].get("actor_warmup", 0) + max(0.2 * frames, record["budget"]["eval_interval"])
     first = next((r for r in curve if r["frames"] == 0), {"normalized_mean": math.nan, "success_rate": math.nan})
     start, start_success = first["normalized_mean"], first["success_rate"]
     early = [r["normalized_mean"] for r in curve if 0 < r["frames"] <= window]

@@ -253,6 +253,24 @@ def test_online_section_pools_the_training_seeds(tmp_path):
     assert "training seeds [0, 1]" in text
 
 
+def test_online_dip_is_counted_from_the_end_of_the_actor_warmup(tmp_path):
+    """With ``actor_warmup`` the actor is frozen at first, so the dip window (20% of the online steps, at least one
+    evaluation interval) starts where the warm-up ends; the targets line names the warm-up."""
+    cache = tmp_path / "grid.jsonl"
+    warm = [_online_record(row, actor, "td3bc", 0, [100.0, 100.0, 100.0, 0.7, 0.5, 0.5], 0.5,
+                           {"actor_warmup": 4000}) for row, actor in (("mcnn_td3bc", "mcnn"), ("mlp_td3bc", "mlp"))]
+    plain = _online_record("mcnn_td3bc", "mcnn", "td3bc", 0, [100.0, 0.6, 0.5], 0.5)
+    cache.write_text("\n".join(json.dumps(r) for r in [*warm, plain]) + "\n")
+    import online_grid
+
+    assert online_grid.summarize_row(warm[0])["dip"] == 0.7  # the evaluation at 6000 = 4000 + 2000 steps
+    assert online_grid.summarize_row(plain)["dip"] == 0.6
+    text = "\n".join(benchmark._online_section(cache))
+    assert "| mcnn_td3bc | mcnn | td3bc | 1 | 100.0 | 0.7 | 0.5 | -99.3 |" in text
+    assert "(10000 online steps, offline objective bc, actor warm-up 4000, 1 seed)" in text
+    assert "(10000 online steps, offline objective bc, 1 seed)" in text
+
+
 def test_online_section_shows_the_memory_weight_and_the_chosen_memory_term(tmp_path):
     cache = tmp_path / "grid.jsonl"
     rec = _online_record("mcnn_interp_holdout_td3bc", "mcnn", "td3bc", 0, [94.0, 0.6, 0.9], 0.9)
@@ -273,9 +291,17 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
 
     args = argparse.Namespace(task="door-expert", num_episodes=5, num_steps=None, seed=0, offline_steps=2000,
                               offline_objective="bc", network_input_norm="none", frames=10000, utd=0.25,
-                              eval_interval=2000, eval_episodes=10, run_root="runs", td3bc_alpha=2.5)
+                              eval_interval=2000, eval_episodes=10, run_root="runs", td3bc_alpha=2.5,
+                              actor_warmup=0)
     default = online_grid.budget(args)
-    assert "td3bc_alpha" not in default  # the rows run before the option keep their keys
+    assert "td3bc_alpha" not in default and "actor_warmup" not in default  # earlier rows keep their keys
+    cfg = online_grid.row_config("mlp_td3bc", args)
+    assert cfg["online"]["actor_warmup"] == 0 and "warmup" not in cfg["run_dir"]
+    args.actor_warmup = 4000
+    assert online_grid.budget(args) == {**default, "actor_warmup": 4000}
+    cfg = online_grid.row_config("mlp_td3bc", args)
+    assert cfg["online"]["actor_warmup"] == 4000 and cfg["run_dir"].endswith("-warmup4000/mlp_td3bc-seed0")
+    args.actor_warmup = 0
     cfg = online_grid.row_config("mlp_td3bc", args)
     assert cfg["optim"]["td3bc_alpha"] == 2.5 and "alpha" not in cfg["run_dir"]
     args.td3bc_alpha = 0.1
