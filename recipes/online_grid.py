@@ -104,6 +104,9 @@ def row_config(name: str, args) -> dict:
     if args.actor_warmup:  # likewise: 0, the recipe's default, keeps the earlier folders
         tag += f"-warmup{args.actor_warmup}"
     cfg["online"]["actor_warmup"] = args.actor_warmup
+    if args.iql_temperature != DEFAULT_IQL_TEMPERATURE:
+        tag += f"-beta{args.iql_temperature:g}"
+    cfg["optim"]["iql_temperature"] = args.iql_temperature
     cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
 
@@ -115,6 +118,9 @@ OLD_BUDGET = {"offline_objective": "loss", "network_input_norm": "none (MCNN act
 #: the recipe's optim.td3bc_alpha (TD3+BC's published 2.5): budgets at it do not carry the key, so the rows run
 #: before the option keep their keys
 DEFAULT_TD3BC_ALPHA = 2.5
+#: the recipe's optim.iql_temperature (IQL's published locomotion value; its official Adroit and Kitchen config,
+#: configs/kitchen_config.py of ikostrikov/implicit_q_learning, uses 0.5): likewise kept out of default budgets
+DEFAULT_IQL_TEMPERATURE = 3.0
 
 
 def budget(args) -> dict:
@@ -123,7 +129,8 @@ def budget(args) -> dict:
             "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes,
             "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm,
             **({} if args.td3bc_alpha == DEFAULT_TD3BC_ALPHA else {"td3bc_alpha": args.td3bc_alpha}),
-            **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {})}
+            **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {}),
+            **({} if args.iql_temperature == DEFAULT_IQL_TEMPERATURE else {"iql_temperature": args.iql_temperature})}
 
 
 def read_cache(path: Path) -> list[dict]:
@@ -239,6 +246,8 @@ def main(argv=None) -> None:
                    help="TD3+BC's alpha (recipe optim.td3bc_alpha): the weight of the Q term against the BC term")
     p.add_argument("--actor-warmup", type=int, default=0,
                    help="recipe online.actor_warmup: online env steps whose updates train only the critics")
+    p.add_argument("--iql-temperature", type=float, default=DEFAULT_IQL_TEMPERATURE,
+                   help="IQL's beta (recipe optim.iql_temperature): 3 locomotion, 0.5 IQL's own Adroit/Kitchen config")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)

@@ -292,7 +292,7 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
     args = argparse.Namespace(task="door-expert", num_episodes=5, num_steps=None, seed=0, offline_steps=2000,
                               offline_objective="bc", network_input_norm="none", frames=10000, utd=0.25,
                               eval_interval=2000, eval_episodes=10, run_root="runs", td3bc_alpha=2.5,
-                              actor_warmup=0)
+                              actor_warmup=0, iql_temperature=3.0)
     default = online_grid.budget(args)
     assert "td3bc_alpha" not in default and "actor_warmup" not in default  # earlier rows keep their keys
     cfg = online_grid.row_config("mlp_td3bc", args)
@@ -302,6 +302,12 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
     cfg = online_grid.row_config("mlp_td3bc", args)
     assert cfg["online"]["actor_warmup"] == 4000 and cfg["run_dir"].endswith("-warmup4000/mlp_td3bc-seed0")
     args.actor_warmup = 0
+    assert "iql_temperature" not in default and cfg["optim"]["iql_temperature"] == 3.0
+    args.iql_temperature = 0.5
+    assert online_grid.budget(args) == {**default, "iql_temperature": 0.5}
+    cfg = online_grid.row_config("mcnn_iql", args)
+    assert cfg["optim"]["iql_temperature"] == 0.5 and cfg["run_dir"].endswith("-beta0.5/mcnn_iql-seed0")
+    args.iql_temperature = 3.0
     cfg = online_grid.row_config("mlp_td3bc", args)
     assert cfg["optim"]["td3bc_alpha"] == 2.5 and "alpha" not in cfg["run_dir"]
     args.td3bc_alpha = 0.1

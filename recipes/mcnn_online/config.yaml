@@ -80,7 +80,7 @@ optim:
   tau: 0.005              # SoftUpdate
   policy_delay: 2         # td3bc: actor and target updates every 2 critic steps
   td3bc_alpha: 2.5
-  iql_temperature: 3.0
+  iql_temperature: 3.0     # IQL's beta: 3 is its locomotion value; its official Adroit/Kitchen config uses 0.5
   iql_expectile: 0.7
   reward_scale: 1.0
 
