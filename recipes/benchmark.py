@@ -1545,7 +1545,9 @@ def _online_section(cache: Path) -> list[str]:
             m, p = f"mcnn_{loss}", f"mlp_{loss}"
             if rows.get(m) and rows.get(p):
                 mf, pf = mean(m, "final"), mean(p, "final")
-                parts.append(f"{loss}: MCNN {mf:.2f} vs MLP {pf:.2f} ({'above' if mf > pf else 'not above'})")
+                verdict = ("tied to 2 decimals" if f"{mf:.2f}" == f"{pf:.2f}" else
+                           "above" if mf > pf else "not above")
+                parts.append(f"{loss}: MCNN {mf:.2f} vs MLP {pf:.2f} ({verdict})")
         dips = [f"{n} {float(np.mean([x['dip'] - x['offline'] for x in r])):+.1f}" for n, r in rows.items()
                 if n.startswith("mcnn") and all(math.isfinite(x["dip"] - x["offline"]) for x in r)]
         if dips:

@@ -268,6 +268,7 @@ def test_online_dip_is_counted_from_the_end_of_the_actor_warmup(tmp_path):
     text = "\n".join(benchmark._online_section(cache))
     assert "| mcnn_td3bc | mcnn | td3bc | 1 | 100.0 | 0.7 | 0.5 | -99.3 |" in text
     assert "(10000 online steps, offline objective bc, actor warm-up 4000, 1 seed)" in text
+    assert "td3bc: MCNN 0.50 vs MLP 0.50 (tied to 2 decimals)" in text  # equal finals are not "above"
     assert "(10000 online steps, offline objective bc, 1 seed)" in text
 
 
