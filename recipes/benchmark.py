@@ -1553,9 +1553,7 @@ def _online_section(cache: Path) -> list[str]:
         if dips:
             parts.append(f"dip minus offline score (seed mean): {', '.join(dips)}")
         frames = b["frames"]
-        extra = "".join(f", {label} {b[key]:g}" for key, label in (("td3bc_alpha", "TD3+BC alpha"),
-                                                                      ("actor_warmup", "actor warm-up"),
-                                                                      ("iql_temperature", "IQL beta"))
+        extra = "".join(f", {label} {b[key]:g}" for key, (_, _, _, label) in online_grid.OPTIONAL_BUDGET.items()
                         if key in b)  # the optional budget keys, so that no two budgets read the same
         targets.append(f"- {b['task']} ({frames} online steps, offline objective {b.get('offline_objective')}{extra}, "
                        f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}): " + "; ".join(parts) + ".")

@@ -83,7 +83,8 @@ def row_config(name: str, args) -> dict:
                progress=False, logger={"backend": "csv", "exp_name": name})
     cfg["offline"].update(steps=args.offline_steps, objective=args.offline_objective)
     cfg["network"]["input_norm"] = args.network_input_norm
-    cfg["optim"]["td3bc_alpha"] = args.td3bc_alpha
+    for key, (section, _, _, _) in OPTIONAL_BUDGET.items():
+        cfg[section][key] = getattr(args, key)
     cfg["online"].update(frames=args.frames, anneal_frames=args.frames, utd=args.utd)
     cfg["eval"].update(interval=args.eval_interval, episodes=args.eval_episodes, final_episodes=args.eval_episodes)
     cfg["checkpoint"].update(interval=args.eval_interval, offline_interval=500)
@@ -99,14 +100,9 @@ def row_config(name: str, args) -> dict:
     tag = f"{args.task}-n{args.num_episodes}-s{args.num_steps}-off{args.offline_steps}-f{args.frames}-utd{args.utd:g}"
     tag += f"-e{args.eval_interval}x{args.eval_episodes}"  # one folder per budget: a checkpoint resumes its own row
     tag += f"-{args.offline_objective}-in{args.network_input_norm}"
-    if args.td3bc_alpha != DEFAULT_TD3BC_ALPHA:  # the default keeps the folders of the rows run before the option
-        tag += f"-alpha{args.td3bc_alpha:g}"
-    if args.actor_warmup:  # likewise: 0, the recipe's default, keeps the earlier folders
-        tag += f"-warmup{args.actor_warmup}"
-    cfg["online"]["actor_warmup"] = args.actor_warmup
-    if args.iql_temperature != DEFAULT_IQL_TEMPERATURE:
-        tag += f"-beta{args.iql_temperature:g}"
-    cfg["optim"]["iql_temperature"] = args.iql_temperature
+    for key, value in _optional_budget(args).items():  # the defaults keep the folders of the rows run before them
+        short = OPTIONAL_BUDGET[key][1]
+        tag += f"-{short}{value:g}" if isinstance(value, float) else f"-{short}{value}"
     cfg["run_dir"] = str(Path(args.run_root) / tag / f"{name}-seed{args.seed}")
     return cfg
 
@@ -115,12 +111,22 @@ def row_config(name: str, args) -> dict:
 #: everything with the online loss, and the MCNN actor's network read the z-scored observation (the MLP actors'
 #: read it unscaled).
 OLD_BUDGET = {"offline_objective": "loss", "network_input_norm": "none (MCNN actor: zscore)"}
-#: the recipe's optim.td3bc_alpha (TD3+BC's published 2.5): budgets at it do not carry the key, so the rows run
-#: before the option keep their keys
-DEFAULT_TD3BC_ALPHA = 2.5
-#: the recipe's optim.iql_temperature (IQL's published locomotion value; its official Adroit and Kitchen config,
-#: configs/kitchen_config.py of ikostrikov/implicit_q_learning, uses 0.5): likewise kept out of default budgets
-DEFAULT_IQL_TEMPERATURE = 3.0
+#: Budget keys added as options after rows were run: key (also the argparse name) -> (recipe config section, run
+#: folder tag, default, report label). A budget at the default does not carry the key, so the rows run before the
+#: option keep their keys and folders. td3bc_alpha: TD3+BC's published 2.5; actor_warmup: 0, no warm-up;
+#: iql_temperature: IQL's published locomotion value (its official Adroit and Kitchen config,
+#: configs/kitchen_config.py of ikostrikov/implicit_q_learning, uses 0.5).
+OPTIONAL_BUDGET: dict[str, tuple[str, str, float, str]] = {
+    "td3bc_alpha": ("optim", "alpha", 2.5, "TD3+BC alpha"),
+    "actor_warmup": ("online", "warmup", 0, "actor warm-up"),
+    "iql_temperature": ("optim", "beta", 3.0, "IQL beta"),
+}
+
+
+def _optional_budget(args) -> dict:
+    """The :data:`OPTIONAL_BUDGET` keys whose value in ``args`` is not the default, in the table's order."""
+    return {key: getattr(args, key) for key, (_, _, default, _) in OPTIONAL_BUDGET.items()
+            if getattr(args, key) != default}
 
 
 def budget(args) -> dict:
@@ -128,9 +134,7 @@ def budget(args) -> dict:
             "offline_steps": args.offline_steps, "frames": args.frames, "utd": args.utd,
             "eval_interval": args.eval_interval, "eval_episodes": args.eval_episodes,
             "offline_objective": args.offline_objective, "network_input_norm": args.network_input_norm,
-            **({} if args.td3bc_alpha == DEFAULT_TD3BC_ALPHA else {"td3bc_alpha": args.td3bc_alpha}),
-            **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {}),
-            **({} if args.iql_temperature == DEFAULT_IQL_TEMPERATURE else {"iql_temperature": args.iql_temperature})}
+            **_optional_budget(args)}
 
 
 def read_cache(path: Path) -> list[dict]:
@@ -242,11 +246,11 @@ def main(argv=None) -> None:
                    help="the offline phase: bc (actor by behaviour cloning, critics by the loss) or loss")
     p.add_argument("--network-input-norm", default="none", choices=list(recipe.INPUT_NORMS),
                    help="every actor's network input (recipe network.input_norm)")
-    p.add_argument("--td3bc-alpha", type=float, default=DEFAULT_TD3BC_ALPHA,
+    p.add_argument("--td3bc-alpha", type=float, default=OPTIONAL_BUDGET["td3bc_alpha"][2],
                    help="TD3+BC's alpha (recipe optim.td3bc_alpha): the weight of the Q term against the BC term")
-    p.add_argument("--actor-warmup", type=int, default=0,
+    p.add_argument("--actor-warmup", type=int, default=OPTIONAL_BUDGET["actor_warmup"][2],
                    help="recipe online.actor_warmup: online env steps whose updates train only the critics")
-    p.add_argument("--iql-temperature", type=float, default=DEFAULT_IQL_TEMPERATURE,
+    p.add_argument("--iql-temperature", type=float, default=OPTIONAL_BUDGET["iql_temperature"][2],
                    help="IQL's beta (recipe optim.iql_temperature): 3 locomotion, 0.5 IQL's own Adroit/Kitchen config")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)

@@ -564,11 +564,10 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     terms = list(_LOSS_TERMS[cfg["loss"]])
     actor_step = cfg["loss"] != "td3bc" or step % int(cfg["optim"]["policy_delay"]) == 0
     values = {}
-    if objective == "bc":
+    if objective == "bc" or not train_actor:
         terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
-        values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step, clone=clone)
-    elif not train_actor:
-        terms = [t for t in terms if t not in ("loss_actor", "loss_alpha")]
+        if objective == "bc":
+            values["loss_bc"] = behaviour_cloning_loss(agent.actor, batch, step, clone=clone)
     elif not actor_step:
         terms.remove("loss_actor")
     parts = {**{t: out[t] for t in terms}, **values}
