@@ -189,6 +189,13 @@ def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monk
     with pytest.raises(ImportError, match=r"'search.backend' is 'faiss'.*pip install faiss-cpu"):
         utils.validate_config(cfg)
     monkeypatch.delitem(sys.modules, "faiss")
+    for key, bad, msg in (("target_recall", 1.5, r"'search.target_recall' must be a number in \(0, 1\], got 1.5"),
+                          ("target_recall", "high", r"'search.target_recall' must be a number in \(0, 1\]"),
+                          ("warmup_queries", -1, r"'search.warmup_queries' must be an integer >= 0"),
+                          ("warmup_queries", 2.5, r"'search.warmup_queries' must be an integer >= 0")):
+        cfg["search"] = {"backend": "ivf", key: bad}
+        with pytest.raises(ValueError, match=msg):
+            utils.validate_config(cfg)
 
     from torchrl_mcnn import MCNNActor
     from torchrl_mcnn.memories.bank import MemoryBank
@@ -207,6 +214,23 @@ def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monk
     with pytest.raises(RuntimeError, match="stop here"):
         utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
     assert seen == ["ivf"] and bank.search_backend == "exact"  # restored, even when the evaluation fails
+
+    # search.warmup_queries and search.target_recall reach the evaluation's index
+    cfg["search"] = {"backend": "ivf", "warmup_queries": 7, "target_recall": 0.95}
+    utils.validate_config(cfg)
+    assert utils.search_options(cfg) == {"warmup_queries": 7, "target_recall": 0.95}
+    indices = []
+
+    def fake_evaluate_2(policy, task, **kwargs):
+        b = policy.memory_bank
+        indices.append(b._search_cache.index_for(b._search_tensors()[1]))
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(utils, "evaluate", fake_evaluate_2)
+    ds = utils.Dataset("x", None, None, None, None, 1, eval_search="ivf", eval_search_options=utils.search_options(cfg))
+    with pytest.raises(RuntimeError, match="stop here"):
+        utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
+    assert indices[0].warmup_queries == 7 and indices[0].target_recall == 0.95 and indices[0].warming_up
 
 
 def test_input_norm_auto_picks_the_lowest_heldout_error_and_never_rolls_out(datasets_path, tmp_path, monkeypatch):

@@ -208,6 +208,71 @@ def test_calibration_queries_tune_at_build(backend, door_split):
     assert recall_at_1(cal.search(held[1::2], 1)[1], exact_d) >= 0.98
 
 
+@pytest.mark.parametrize("backend", APPROX)
+def test_warmup_answers_the_first_queries_exactly_then_tunes_on_them(backend, door_split):
+    """The first demos' every step as the base, the last demos' states as the real queries (a rollout's states
+    are not memories): leave-one-out tunes on the base's own temporal neighbours, the warm-up on the queries."""
+    z, _, _ = door_split
+    base, held = z[:5000], z[5000:]
+    loo = make_index(backend)
+    loo.build(base)
+    warm = make_index(backend, warmup_queries=600, target_recall=0.995)
+    warm.build(base)
+    assert warm.warming_up and warm.tuned_recall is None  # no build-time tuning
+    first, rest = held[:600], held[600:]
+    exact_idx, exact_d = nearest_neighbors(first, base, 1)
+    for chunk in first.split(250):  # queries arrive in batches; the one that completes the warm-up included
+        assert warm.warming_up
+        idx, _ = warm.search(chunk, 1)
+        assert torch.equal(idx, nearest_neighbors(chunk, base, 1)[0])  # answered by the exact search
+    assert not warm.warming_up
+    assert warm.tuned_recall >= 0.995 and warm.effort > loo.effort
+    exact_rest = nearest_neighbors(rest, base, 1)[1]
+    assert recall_at_1(warm.search(rest, 1)[1], exact_rest) > recall_at_1(loo.search(rest, 1)[1], exact_rest)
+    assert recall_at_1(warm.search(rest, 1)[1], exact_rest) >= 0.97
+    warm.build(base)  # a rebuild warms up again
+    assert warm.warming_up
+
+
+@pytest.mark.parametrize("backend", APPROX)
+def test_warmup_keeps_a_given_effort(backend, door_split):
+    _, base, q = door_split
+    index = make_index(backend, nprobe=2, warmup_queries=10)
+    index.build(base)
+    assert not index.warming_up and index.effort == 2
+    index.search(q[:20], 1)
+    assert index.effort == 2
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "10"])
+def test_warmup_queries_must_be_a_non_negative_int(bad):
+    with pytest.raises(ValueError, match=r"warmup_queries must be an int >= 0"):
+        TorchIVFIndex(warmup_queries=bad)
+
+
+def test_bank_searching_with_options_keeps_one_index_per_setting():
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(4000, 6, generator=g)
+    bank = MemoryBank.from_tensors(obs, torch.rand(4000, 2, generator=g))
+    queries = obs[:40] + 0.3 * torch.randn(40, 6, generator=g)
+    with bank.searching_with("ivf", warmup_queries=40, target_recall=0.999):
+        index = bank._search_cache.index_for(bank._search_tensors()[1])
+        assert index.warming_up
+        inside = bank.lookup(queries).index
+        assert not index.warming_up
+    assert torch.equal(inside, bank.lookup(queries).index)  # the warm-up queries were answered exactly
+    with bank.searching_with("ivf", warmup_queries=40, target_recall=0.999):  # the same setting: the same index
+        assert bank._search_cache.index_for(bank._search_tensors()[1]) is index
+    with bank.searching_with("ivf"):  # another setting: another index
+        assert bank._search_cache.index_for(bank._search_tensors()[1]) is not index
+    with pytest.raises(ValueError, match="warmup_queries must be an int >= 0"):
+        with bank.searching_with("ivf", warmup_queries=-3):
+            pass
+    assert bank.search_backend == "exact"
+
+
 @needs_faiss
 def test_faiss_hnsw_recall(door_split):
     _, base, q = door_split

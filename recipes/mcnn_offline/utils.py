@@ -16,7 +16,7 @@ import re
 import signal
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -167,9 +167,22 @@ def search_backend(cfg: Mapping[str, Any]) -> str:
     return str((cfg.get("search") or {}).get("backend", "exact"))
 
 
+#: ``search`` keys passed to an approximate index (:class:`~torchrl_mcnn.memories.search.ApproximateIndex`).
+SEARCH_OPTIONS = ("target_recall", "warmup_queries")
+
+
+def search_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``search`` keys of :data:`SEARCH_OPTIONS` that the config sets (the index's defaults otherwise)."""
+    group = cfg.get("search") or {}
+    options = {k: group[k] for k in SEARCH_OPTIONS if group.get(k) is not None}
+    if isinstance(options.get("warmup_queries"), float):  # 1000.0 from a yaml float or the command line
+        options["warmup_queries"] = int(options["warmup_queries"])
+    return options
+
+
 def _check_search(cfg: Mapping[str, Any]) -> None:
     backend = search_backend(cfg)
-    from torchrl_mcnn.memories.search import make_index
+    from torchrl_mcnn.memories.search import ApproximateIndex, make_index
 
     try:
         make_index(backend, num_points=0)  # an unknown name, or faiss asked for and not installed
@@ -177,6 +190,19 @@ def _check_search(cfg: Mapping[str, Any]) -> None:
         raise ValueError(f"Config key 'search.backend' is {backend!r}: {err}") from None
     except ImportError as err:
         raise ImportError(f"Config key 'search.backend' is {backend!r}: {err}") from None
+    group = cfg.get("search") or {}
+    recall = group.get("target_recall")
+    if recall is not None and (isinstance(recall, bool) or not isinstance(recall, (int, float))
+                               or not 0.0 < recall <= 1.0):
+        raise ValueError(f"Config key 'search.target_recall' must be a number in (0, 1], got {recall!r} "
+                         "(e.g. search.target_recall=0.999).")
+    if group.get("warmup_queries") is not None:
+        _check_int(cfg, "search.warmup_queries", minimum=0, what=" (first lookups answered exactly, then tuned on)")
+    options = search_options(cfg)
+    try:
+        ApproximateIndex(**options)  # anything else the index would refuse
+    except ValueError as err:
+        raise ValueError(f"Config group 'search': {err}") from None
 
 
 def _validate_backbone(cfg: Mapping[str, Any], method: str) -> None:
@@ -332,6 +358,7 @@ class Dataset:
     ref_max: float | None
     num_episodes: int
     eval_search: str = "exact"  # the memory search of every rollout (run_eval); training always searches exactly
+    eval_search_options: dict = field(default_factory=dict)  # search.target_recall, search.warmup_queries
 
     @property
     def obs(self) -> torch.Tensor:
@@ -486,7 +513,7 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     n_ep = int(td["episode"].unique().numel())
     logger.info("data: %s, %d transitions in %d episodes", dataset_id, td.shape[0], n_ep)
     return Dataset(name, task, td.select("observation", "action", "episode"), ref_min, ref_max, n_ep,
-                   eval_search=search_backend(cfg))
+                   eval_search=search_backend(cfg), eval_search_options=search_options(cfg))
 
 
 # ----------------------------------------------------------------------------- policies
@@ -619,16 +646,17 @@ def memory_diagnostics(result: EvalResult | None, policy, ds: Dataset,
 
 
 @contextlib.contextmanager
-def evaluation_search(policy, backend: str):
+def evaluation_search(policy, backend: str, options: Mapping[str, Any] | None = None):
     """Every memory bank of ``policy`` searches with ``backend`` inside the block (``search.backend``: ``auto`` is
     exact below ``AUTO_EXACT_MAX_POINTS`` memories and faiss above when it is installed). Training lookups stay
-    exact: an approximate index is rebuilt whenever a loss swaps the memories in."""
+    exact: an approximate index is rebuilt whenever a loss swaps the memories in. ``options``
+    (``search.target_recall``, ``search.warmup_queries``) go to an approximate index."""
     from torchrl_mcnn.memories.bank import MemoryBank
 
     with contextlib.ExitStack() as stack:
         for module in policy.modules():  # each module once, shared ones included
             if isinstance(module, MemoryBank):
-                stack.enter_context(module.searching_with(backend))
+                stack.enter_context(module.searching_with(backend, **dict(options or {})))
         yield
 
 
@@ -641,7 +669,7 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
         env = make_policy_env(policy, ds.task)
     reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
     try:
-        with evaluation_search(policy, ds.eval_search):
+        with evaluation_search(policy, ds.eval_search, ds.eval_search_options):
             result = evaluate(
                 policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
                 return_rollouts=want,

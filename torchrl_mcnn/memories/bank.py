@@ -542,15 +542,17 @@ class MemoryBank(nn.Module):
         make_index(backend, num_points=0, **options)  # validates the name and the options now, not at first lookup
         self.search_backend = backend
         self._search_cache = IndexCache(backend, **options)
-        self._other_caches: dict[str, IndexCache] = {}
+        self._other_caches: dict[tuple, IndexCache] = {}
 
     @contextlib.contextmanager
-    def searching_with(self, backend: str):
+    def searching_with(self, backend: str, **options):
         """Lookups inside the block search with ``backend`` (see :meth:`set_search_backend`); the bank's own comes back after.
 
         For evaluation with a fast index while training keeps the exact search. The index built for
-        ``backend`` is kept between blocks and reused while the memories are unchanged (rebuilt when they
-        change, like every derived tensor), so a run that evaluates often builds it once.
+        ``backend`` (and ``options``, passed to the index class as by :meth:`set_search_backend`, e.g.
+        ``target_recall``, ``warmup_queries``) is kept between blocks and reused while the memories are
+        unchanged (rebuilt when they change, like every derived tensor), so a run that evaluates often
+        builds it once.
 
         Examples:
             >>> import torch
@@ -561,16 +563,18 @@ class MemoryBank(nn.Module):
             >>> bank.search_backend
             'exact'
         """
-        if backend == self.search_backend:
+        if backend == self.search_backend and options == self._search_cache.options:
             yield self
             return
         from torchrl_mcnn.memories.search import IndexCache, make_index
 
         caches = self.__dict__.setdefault("_other_caches", {})  # (absent on a bank unpickled from an older version)
-        cache = caches.get(backend)
+        key = (backend, *sorted(options.items()))
+        cache = caches.get(key)
         if cache is None:
-            make_index(backend, num_points=0)  # the clear errors (unknown name, faiss missing) before anything changes
-            cache = caches[backend] = IndexCache(backend)
+            # the clear errors (unknown name or option, faiss missing) before anything changes
+            make_index(backend, num_points=0, **options)
+            cache = caches[key] = IndexCache(backend, **options)
         own = (self.search_backend, self._search_cache)
         self.search_backend, self._search_cache = backend, cache
         try:

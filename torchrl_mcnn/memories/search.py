@@ -383,8 +383,12 @@ class SearchIndex:
                 torch.empty(0, k, dtype=base.dtype, device=base.device),
             )
         queries = queries.detach()
-        idx = self._search(queries, k)
+        idx = self._answer(queries, k)
         return _finish(queries, base, idx)
+
+    def _answer(self, queries: torch.Tensor, k: int) -> torch.Tensor:
+        # the rows that answer checked queries; an approximate index may answer some exactly
+        return self._search(queries, k)
 
     def update_rows(self, base: torch.Tensor, rows: torch.Tensor) -> bool:
         """Re-indexes in place after ``rows`` of the indexed points were written (or appended).
@@ -512,12 +516,25 @@ class ApproximateIndex(SearchIndex):
     drawn like the real queries (dataset observations, in the index's space: z-scored for a bank
     searching in ``"normalized"`` space) to tune on them.
 
+    When no such sample exists before the lookups start (the states a policy will visit),
+    ``warmup_queries=N`` tunes on the real queries themselves: the first ``N`` queries searched
+    after a build are answered by the exact search and kept, and the effort is then re-tuned on
+    them (:attr:`warming_up` says whether that is still pending). Measured on the first 100k steps
+    of the PointMaze UMaze data (8-D, a bank of every point): leave-one-out chose ``nprobe = 3``
+    (recall 0.994 on its own sample), which finds the exact nearest memory for only 96.5% of the
+    states that exact 1-NN rollouts visit, and lowered the 1-NN policy's score from 48.2 to 46.4;
+    leave-one-*episode*-out (the nearest point of another episode as the target) chose the same
+    ``nprobe = 3``. Tuned on rollout states, recall 0.99 needs ``nprobe = 6`` (``docs/reliability.md``).
+
     Args:
         target_recall: recall of the nearest neighbour to reach when tuning.
         calibration_size: leave-one-out base points (or calibration queries) used by :meth:`tune`.
         calibration_queries: optional ``(N, D)`` queries to tune on at build time instead of
             leave-one-out (a random ``calibration_size`` of them).
         seed: random source of training and calibration samples.
+        warmup_queries: answer this many first queries after each build exactly, then tune on
+            them, instead of tuning at build time (``0``: no warm-up). Ignored when the effort is
+            given (``nprobe``, ``ef_search``).
     """
 
     def __init__(
@@ -526,10 +543,15 @@ class ApproximateIndex(SearchIndex):
         calibration_size: int = 1000,
         calibration_queries: torch.Tensor | None = None,
         seed: int = 0,
+        warmup_queries: int = 0,
     ) -> None:
         super().__init__()
         if not 0.0 < target_recall <= 1.0:
             raise ValueError(f"target_recall must be in (0, 1], got {target_recall!r}.")
+        if isinstance(warmup_queries, bool) or not isinstance(warmup_queries, int) or warmup_queries < 0:
+            raise ValueError(
+                f"warmup_queries must be an int >= 0 (queries answered exactly, then tuned on), got {warmup_queries!r}."
+            )
         if calibration_queries is not None and (
             not isinstance(calibration_queries, torch.Tensor) or calibration_queries.ndim != 2
         ):
@@ -538,7 +560,9 @@ class ApproximateIndex(SearchIndex):
         self.calibration_size = int(calibration_size)
         self.calibration_queries = calibration_queries
         self.seed = int(seed)
+        self.warmup_queries = int(warmup_queries)
         self.tuned_recall: float | None = None
+        self._warmup: list[torch.Tensor] | None = None  # the queries kept while warming up
 
     # -------------------------------------------------------------- effort (subclass hooks)
     def _efforts(self) -> list[int]:
@@ -556,12 +580,37 @@ class ApproximateIndex(SearchIndex):
         raise NotImplementedError
 
     # -------------------------------------------------------------- tuning
+    @property
+    def warming_up(self) -> bool:
+        """Whether the next queries are still answered exactly, to be tuned on (``warmup_queries``)."""
+        return self._warmup is not None
+
+    def _answer(self, queries: torch.Tensor, k: int) -> torch.Tensor:
+        if self._warmup is None:
+            return self._search(queries, k)
+        idx = exact_knn(queries, self._base, k)
+        self._warmup.append(queries.clone())
+        seen = sum(q.shape[0] for q in self._warmup)
+        if seen >= self.warmup_queries:
+            kept = torch.cat(self._warmup)
+            self._warmup = None
+            self.tune(kept)
+            logger.info(
+                "%s: tuned on the first %d real queries (answered exactly): effort %d, recall %.4f",
+                type(self).__name__, kept.shape[0], self.effort, self.tuned_recall,
+            )
+        return idx
+
     def build(self, base: torch.Tensor) -> None:
         super().build(base)
         given = self._given_effort()
+        # a fixed effort stays fixed: no warm-up re-tunes it
+        self._warmup = [] if self.warmup_queries > 0 and given is None else None
         if given is not None:
             self.effort = given
             return
+        if self._warmup is not None:
+            return  # tuned on the first real queries instead (answered exactly until then)
         q = self.calibration_queries
         if q is not None:
             if q.shape[1] != base.shape[1]:
@@ -698,7 +747,8 @@ class FaissIndex(ApproximateIndex):
         train_size: points the IVF k-means is trained on (default ``40 * nlist``).
         n_iter: IVF k-means iterations.
         threads: faiss OpenMP threads (``None``: faiss's default). faiss's setting is global.
-        target_recall, calibration_size, calibration_queries, seed: see :class:`ApproximateIndex`.
+        target_recall, calibration_size, calibration_queries, seed, warmup_queries: see
+            :class:`ApproximateIndex`.
 
     Raises:
         ImportError: if faiss is not installed (``pip install faiss-cpu``).
@@ -736,9 +786,10 @@ class FaissIndex(ApproximateIndex):
         calibration_size: int = 1000,
         calibration_queries: torch.Tensor | None = None,
         seed: int = 0,
+        warmup_queries: int = 0,
     ) -> None:
         self._faiss = _import_faiss()
-        super().__init__(target_recall, calibration_size, calibration_queries, seed)
+        super().__init__(target_recall, calibration_size, calibration_queries, seed, warmup_queries)
         if kind not in ("ivf", "hnsw"):
             raise ValueError(f"FaissIndex: kind must be 'ivf' or 'hnsw', got {kind!r}.")
         self.kind = kind
@@ -852,7 +903,8 @@ class TorchIVFIndex(ApproximateIndex):
         nprobe: cells probed; ``None`` tunes it at build time.
         train_size: points the coarse k-means is trained on (default ``40 * nlist``).
         n_iter: coarse k-means iterations.
-        target_recall, calibration_size, calibration_queries, seed: see :class:`ApproximateIndex`.
+        target_recall, calibration_size, calibration_queries, seed, warmup_queries: see
+            :class:`ApproximateIndex`.
 
     Examples:
         >>> import torch
@@ -879,8 +931,9 @@ class TorchIVFIndex(ApproximateIndex):
         calibration_size: int = 1000,
         calibration_queries: torch.Tensor | None = None,
         seed: int = 0,
+        warmup_queries: int = 0,
     ) -> None:
-        super().__init__(target_recall, calibration_size, calibration_queries, seed)
+        super().__init__(target_recall, calibration_size, calibration_queries, seed, warmup_queries)
         self.nlist = nlist
         self.nprobe = nprobe
         self.train_size = train_size
