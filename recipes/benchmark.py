@@ -345,7 +345,7 @@ def run_select_cell(job: dict) -> list[dict]:
                 **({"input_norm_chosen": d["input_norm"], "input_norm_heldout_mse": d["norm_choice"]["heldout_mse"]}
                    if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
-                "val_episodes": job["val_episodes"]}
+                "val_episodes": job["val_episodes"], **_search_record(ds)}
 
         def emit(method, actor, base=base, seed=seed, d=d, t1=t1, **extra):
             r, diag = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
@@ -369,6 +369,11 @@ def run_select_cell(job: dict) -> list[dict]:
              best_step=holdout_choice["step"], chosen=holdout_choice,
              holdout_errors_best={c: pooled_hold[c] for c in sorted(pooled_hold, key=pooled_hold.get)[:10]})
     return rows
+
+
+def _search_record(ds) -> dict:
+    """How the job's evaluations searched the memories (rows cached before this record have none)."""
+    return {"eval_search": ds.eval_search, "eval_search_options": dict(ds.eval_search_options)}
 
 
 def run_job(job: dict) -> list[dict]:
@@ -415,7 +420,7 @@ def run_job(job: dict) -> list[dict]:
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
     base.update(table=job.get("table"), label=job.get("label"), aliases=job.get("aliases"),
                 n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes,
-                input_norm=cfg["network"]["input_norm"], **extra)
+                input_norm=cfg["network"]["input_norm"], **_search_record(ds), **extra)
     rows = [{**base, "method": job["method"] + suffix, **utils.summarize(result), **diag, "history": history,
              "train_seconds": train_s, "seconds": time.perf_counter() - t0}]
     if job["method"] == "mlp_bc" and job["grid"] in ("main", "early_stop"):
@@ -805,6 +810,22 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
+def _loo_search_note(results: dict) -> list[str]:
+    """A line naming the cells whose variant rows were evaluated with the faiss index tuned leave-one-out (rows of
+    100k memories or more cached before ``search.warmup_queries``), against 1-NN rows searched exactly."""
+    from torchrl_mcnn.memories.search import AUTO_EXACT_MAX_POINTS
+
+    old = sorted({" ".join(_cell_name(json.loads(c))) for (c, key), (_, rs) in results.items()
+                  if key.startswith("mcnn_interp") and any(r.get("n_train", 0) >= AUTO_EXACT_MAX_POINTS
+                                                          and "eval_search_options" not in r for r in rs)})
+    if not old:
+        return []
+    return ["", f"- Searched with the faiss index tuned leave-one-out (the earlier `search.backend=auto` at 100k memories "
+                f"or more; the 1-NN rows search exactly): {', '.join(old)}. On PointMaze UMaze 100k that index found the "
+                "exact nearest memory for 96.5% of a rollout's states, and lambda 0 scored 46.4 where exact 1-NN "
+                "scores 48.2 (`docs/reliability.md`); new rows tune it on the rollout's first 1000 lookups."]
+
+
 def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
@@ -873,6 +894,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             seeds = ", ".join(_fmt(x) for x in st["per_seed"]) if len(st["per_seed"]) > 1 else "–"
             lines.append(f"| {task} | {size} | {label} | {_fmt(st['mean'])} ± {_fmt(st['se'])} | {seeds} | "
                          f"{_fmt(100 * st['success'], 0)}% | {chosen} |")
+    lines += _loo_search_note(results)
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
     if (de10, "mlp_bc") in results and default:

@@ -231,6 +231,10 @@ def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monk
     with pytest.raises(RuntimeError, match="stop here"):
         utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
     assert indices[0].warmup_queries == 7 and indices[0].target_recall == 0.95 and indices[0].warming_up
+    ds.eval_search = "exact"  # the options are for an approximate index; the exact search ignores them
+    with pytest.raises(RuntimeError, match="stop here"):
+        utils.run_eval(actor, ds, 1, 0, env=object(), diagnostics=False)
+    assert type(indices[1]).__name__ == "ExactIndex"
 
 
 def test_input_norm_auto_picks_the_lowest_heldout_error_and_never_rolls_out(datasets_path, tmp_path, monkeypatch):

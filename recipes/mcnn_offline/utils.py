@@ -653,10 +653,11 @@ def evaluation_search(policy, backend: str, options: Mapping[str, Any] | None = 
     (``search.target_recall``, ``search.warmup_queries``) go to an approximate index."""
     from torchrl_mcnn.memories.bank import MemoryBank
 
+    options = {} if backend == "exact" else dict(options or {})  # the exact search has no effort to tune
     with contextlib.ExitStack() as stack:
         for module in policy.modules():  # each module once, shared ones included
             if isinstance(module, MemoryBank):
-                stack.enter_context(module.searching_with(backend, **dict(options or {})))
+                stack.enter_context(module.searching_with(backend, **options))
         yield
 
 
