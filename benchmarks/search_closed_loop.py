@@ -10,7 +10,7 @@ search: each action is the action of the memory found. This runs it on the eval 
 * faiss IVF at given ``--nprobe`` values;
 
 and measures the recall of the nearest memory of the leave-one-out and warm-up indices on the states of exact-1-NN
-rollouts (``--recall-episodes`` episodes from the eval seed). Writes ``results/search_closed_loop.json``.
+rollouts (``--recall-episodes`` episodes from the validation seed, not the eval seeds). Writes ``results/search_closed_loop.json``.
 
     python benchmarks/search_closed_loop.py --task pointmaze-umaze --num-steps 100000
 
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(name, runs[name], flush=True)
 
     # the recall of each tuning on the states exact 1-NN rollouts visit
-    rollouts = evaluate(policy, ds.task, episodes=args.recall_episodes, seed=benchmark.EVAL_SEED,
+    rollouts = evaluate(policy, ds.task, episodes=args.recall_episodes, seed=benchmark.VAL_SEED,
                         ref_min=ds.ref_min, ref_max=ds.ref_max, return_rollouts=True).rollouts
     states = torch.cat([r["observation"].reshape(-1, ds.obs.shape[-1]) for r in rollouts])
     base = bank._search_tensors()[1]  # the z-scored memories the bank searches
