@@ -822,7 +822,7 @@ def _loo_search_note(results: dict) -> list[str]:
         return []
     return ["", f"- Searched with the faiss index tuned leave-one-out (the earlier `search.backend=auto` at 100k memories "
                 f"or more; the 1-NN rows search exactly): {', '.join(old)}. On PointMaze UMaze 100k that index found the "
-                "exact nearest memory for 96.5% of a rollout's states, and lambda 0 scored 46.4 where exact 1-NN "
+                "exact nearest memory for 97.2% of a rollout's states, and lambda 0 scored 46.4 where exact 1-NN "
                 "scores 48.2 (`docs/reliability.md`); new rows tune it on the rollout's first 1000 lookups."]
 
 

@@ -19,7 +19,7 @@ search:                   # how evaluation rollouts search the memories; trainin
   backend: auto           # auto: exact below 100k memories, faiss above (pip install faiss-cpu; else exact) | exact | faiss | ivf
   warmup_queries: 1000    # an approximate index answers its first 1000 lookups exactly, then tunes its effort on them
                           # (the states the policy visits; leave-one-out tuning on the memories overstated the recall)
-  target_recall: 0.999    # recall of the nearest memory it tunes for (a 3.5% miss rate cost a 1-NN policy 1.7 points)
+  target_recall: 0.999    # recall of the nearest memory it tunes for (missing 2.8% cost a 1-NN policy 1.7 points)
 
 memory:                   # the paper's fixed setting
   builder: neural_gas     # neural_gas | kmeans | random

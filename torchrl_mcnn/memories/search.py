@@ -521,10 +521,11 @@ class ApproximateIndex(SearchIndex):
     after a build are answered by the exact search and kept, and the effort is then re-tuned on
     them (:attr:`warming_up` says whether that is still pending). Measured on the first 100k steps
     of the PointMaze UMaze data (8-D, a bank of every point): leave-one-out chose ``nprobe = 3``
-    (recall 0.994 on its own sample), which finds the exact nearest memory for only 96.5% of the
+    (recall 0.994 on its own sample), which finds the exact nearest memory for only 97.2% of the
     states that exact 1-NN rollouts visit, and lowered the 1-NN policy's score from 48.2 to 46.4;
     leave-one-*episode*-out (the nearest point of another episode as the target) chose the same
-    ``nprobe = 3``. Tuned on rollout states, recall 0.99 needs ``nprobe = 6`` (``docs/reliability.md``).
+    ``nprobe = 3``. A warm-up on the first 1000 lookups (target 0.999) chose ``nprobe = 6``: recall
+    0.9987 on those states, score 47.9 (``docs/reliability.md``).
 
     Args:
         target_recall: recall of the nearest neighbour to reach when tuning.
