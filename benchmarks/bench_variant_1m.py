@@ -75,9 +75,15 @@ def main(argv: list[str] | None = None) -> dict:
         r, _ = utils.run_eval(actor, ds, args.episodes, benchmark.EVAL_SEED, diagnostics=False)
         seconds = time.perf_counter() - t1
         resolved = IndexCache(backend).resolves_to(actor.memory_bank.num_memories)
+        options = {} if backend == "exact" else dict(ds.eval_search_options)
+        bank = actor.memory_bank
+        cache = bank._other_caches.get((backend, *sorted(options.items())))
+        effort = None
+        if cache is not None and resolved != "exact":
+            effort = getattr(cache.index_for(bank._search_tensors()[1]), "effort", None)
         runs[backend] = {"seconds": seconds, "job_seconds": train_s + seconds, "chosen_lambda": chosen,
                          "validation": val, "score": r.score, "success_rate": r.success_rate,
-                         "searched_with": resolved}
+                         "searched_with": resolved, "search_options": options, "effort": effort}
         print(f"{backend:>6}: selection + eval {seconds:.0f} s (job {train_s + seconds:.0f} s), lambda {chosen:g}, "
               f"score {r.score:.1f}, success {r.success_rate:.2f}")
     out = {

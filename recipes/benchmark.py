@@ -551,8 +551,20 @@ def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
                      f"{', '.join(map(str, before))} s.")
     for name, r in runs.items():
         if "speedup_vs_exact" in r:
-            lines.append(f"- `{name}` against the exact search in the same process: **{r['speedup_vs_exact']:.1f}x** "
-                         "on the selection and evaluation.")
+            how = (f", faiss tuned on its first {r['search_options']['warmup_queries']} lookups (nprobe {r['effort']})"
+                   if r.get("search_options", {}).get("warmup_queries") and r.get("effort") else "")
+            lines.append(f"- `{name}`{how} against the exact search in the same process: "
+                         f"**{r['speedup_vs_exact']:.1f}x** on the selection and evaluation.")
+    earlier = path.with_name(path.stem + "_loo.json")
+    if earlier.exists():
+        e = json.loads(earlier.read_text())
+        for name, r in e["runs"].items():
+            if "speedup_vs_exact" in r:
+                lines.append(f"- The earlier run (`{earlier.name}`), `{name}` with faiss tuned leave-one-out: "
+                             f"{r['seconds']:.0f} s against {e['runs']['exact']['seconds']:.0f} s exact "
+                             f"({r['speedup_vs_exact']:.1f}x), lambda {r['chosen_lambda']:g}, score {_fmt(r['score'])} "
+                             f"(exact: {_fmt(e['runs']['exact']['score'])}); load average "
+                             f"{e['load_average_1m_at_start']:.1f} at its start.")
     return lines + [""]
 
 
