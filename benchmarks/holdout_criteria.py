@@ -122,8 +122,11 @@ def main(argv: list[str] | None = None) -> dict:
     cell = {"task": args.task, **({"num_episodes": args.num_episodes} if args.num_episodes else {}),
             **({"num_steps": args.num_steps} if args.num_steps else {})}
     cached = [json.loads(line) for line in args.grid_cache.read_text().splitlines()]
+    def same_cell(c: dict) -> bool:  # the grid writes an unset size as null
+        return {k: v for k, v in c.items() if v is not None} == cell
+
     rollout = [r for r in cached if r.get("grid") == "select" and r["method"] == "mcnn_interp_rollout"
-               and r["cell"] == cell and r["seed"] == args.seed and r.get("input_norm") == "none"
+               and same_cell(r["cell"]) and r["seed"] == args.seed and r.get("input_norm") == "none"
                and r.get("val_scheme") == "per_seed"]
     if not rollout:
         raise SystemExit(f"no cached select-grid row for {cell}, seed {args.seed} (input none, per-seed validation) "
