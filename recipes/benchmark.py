@@ -555,16 +555,21 @@ def _variant_1m_section(path: Path, rows: list[dict]) -> list[str]:
                    if r.get("search_options", {}).get("warmup_queries") and r.get("effort") else "")
             lines.append(f"- `{name}`{how} against the exact search in the same process: "
                          f"**{r['speedup_vs_exact']:.1f}x** on the selection and evaluation.")
-    earlier = path.with_name(path.stem + "_loo.json")
-    if earlier.exists():
-        e = json.loads(earlier.read_text())
+    for other in sorted(path.parent.glob(path.stem + "_*.json")):  # other runs of the same benchmark
+        e = json.loads(other.read_text())
         for name, r in e["runs"].items():
-            if "speedup_vs_exact" in r:
-                lines.append(f"- The earlier run (`{earlier.name}`), `{name}` with faiss tuned leave-one-out: "
-                             f"{r['seconds']:.0f} s against {e['runs']['exact']['seconds']:.0f} s exact "
-                             f"({r['speedup_vs_exact']:.1f}x), lambda {r['chosen_lambda']:g}, score {_fmt(r['score'])} "
-                             f"(exact: {_fmt(e['runs']['exact']['score'])}); load average "
-                             f"{e['load_average_1m_at_start']:.1f} at its start.")
+            if "speedup_vs_exact" not in r:
+                continue
+            how = ("faiss tuned leave-one-out" if "search_options" not in r and other.stem.endswith("_loo")
+                   else "the same search" if "search_options" not in r else "faiss, " + json.dumps(r["search_options"]))
+            lines.append(f"- Another run (`{other.name}`), `{name}` ({how}): {r['seconds']:.0f} s against "
+                         f"{e['runs']['exact']['seconds']:.0f} s exact ({r['speedup_vs_exact']:.1f}x), lambda "
+                         f"{r['chosen_lambda']:g}, score {_fmt(r['score'])} (exact: {_fmt(e['runs']['exact']['score'])}); "
+                         f"load average {e['load_average_1m_at_start']:.1f} at its start, "
+                         f"{e['load_average_1m_at_end']:.1f} at its end.")
+    if lines[-1].startswith("- Another run"):
+        lines.append("- Wall times on this 2-core machine move with the other jobs running beside a benchmark: compare "
+                     "the two searches within one run.")
     return lines + [""]
 
 
