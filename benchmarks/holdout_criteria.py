@@ -23,19 +23,14 @@ import sys
 from pathlib import Path
 
 import torch
+from _recipes import benchmark, utils
 from tensordict import TensorDict
 
+from torchrl_mcnn.functional import squash
+from torchrl_mcnn.modules.mcnn import knn_memory_term
+from torchrl_mcnn.selection import leave_episodes_out, nearest_memories
+
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(ROOT / "recipes"))
-sys.path.insert(0, str(ROOT / "recipes" / "mcnn_offline"))
-
-import benchmark  # noqa: E402
-import utils  # noqa: E402
-
-from torchrl_mcnn.functional import squash  # noqa: E402
-from torchrl_mcnn.modules.mcnn import knn_memory_term  # noqa: E402
-from torchrl_mcnn.selection import leave_episodes_out, nearest_memories  # noqa: E402
 
 CRITERIA = {"mse": lambda e: e.pow(2).mean(), "mae": lambda e: e.abs().mean()}
 

@@ -28,17 +28,12 @@ import time
 from pathlib import Path
 
 import torch
+from _recipes import benchmark, utils
+
+from torchrl_mcnn.evaluation import evaluate
+from torchrl_mcnn.memories.search import FaissIndex, _finish, exact_knn, recall_at_1
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(ROOT / "recipes"))
-sys.path.insert(0, str(ROOT / "recipes" / "mcnn_offline"))
-
-import benchmark  # noqa: E402
-import utils  # noqa: E402
-
-from torchrl_mcnn.evaluation import evaluate  # noqa: E402
-from torchrl_mcnn.memories.search import FaissIndex, _finish, exact_knn, recall_at_1  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:
