@@ -917,6 +917,13 @@ class TorchIVFIndex(ApproximateIndex):
         >>> idx, dist = index.search(q, k=1)
         >>> recall_at_1(dist, nearest_neighbors(q, base, 1)[1]) >= 0.98
         True
+        >>> warm = TorchIVFIndex(warmup_queries=100)  # tuned on its first 100 queries, answered exactly
+        >>> warm.build(base)
+        >>> warm.warming_up
+        True
+        >>> first, _ = warm.search(q[:100], k=1)
+        >>> torch.equal(first, nearest_neighbors(q[:100], base, 1)[0]), warm.warming_up
+        (True, False)
     """
 
     backend = "ivf"
