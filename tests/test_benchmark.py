@@ -412,3 +412,47 @@ def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
     mcnn = dict(bet, method="mcnn_bet", key=bet["key"].replace('"bet"', '"mcnn_bet"'))
     (row,) = benchmark.run_backbone_job(mcnn)
     assert row["method"] == "mcnn_bet" and math.isfinite(row["normalized_mean"])
+
+
+def test_select_report_names_the_cells_searched_with_the_leave_one_out_index():
+    """Variant rows of 100k memories or more cached before the search recorded its warm-up are named; newer rows,
+    smaller cells and the baselines are not."""
+    def cell(**c):
+        return json.dumps(c, sort_keys=True)
+
+    old = {"n_train": 100_000}
+    new = {"n_train": 1_000_000, "eval_search": "auto", "eval_search_options": {"warmup_queries": 1000}}
+    results = {
+        (cell(task="pointmaze-umaze", num_steps=100_000), "mcnn_interp_rollout"): ({}, [old, old]),
+        (cell(task="pointmaze-umaze", num_steps=100_000), "nn1"): ({}, [old]),
+        (cell(task="pointmaze-medium", num_steps=1_000_000), "mcnn_interp_holdout"): ({}, [new]),
+        (cell(task="pointmaze-medium", num_steps=10_000), "mcnn_interp_rollout"): ({}, [{"n_train": 10_000}]),
+        (cell(task="door-expert", num_episodes=10), "mcnn_interp_rollout"): ({}, [{"n_train": 2000}]),
+    }
+    lines = benchmark._loo_search_note(results)
+    assert len(lines) == 2 and "pointmaze-umaze 100k steps" in lines[1]
+    assert "pointmaze-medium" not in lines[1] and "door-expert" not in lines[1]
+    del results[(cell(task="pointmaze-umaze", num_steps=100_000), "mcnn_interp_rollout")]
+    assert benchmark._loo_search_note(results) == []
+
+
+def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
+    def run(exact_s, auto_s, **auto):
+        return {"task": "pointmaze-umaze", "num_steps": 1_000_000, "memories": 1_000_000, "command": "python x",
+                "load_average_1m_at_start": 2.0, "load_average_1m_at_end": 3.0, "cpu_count": 2, "train_seconds": 50.0,
+                "val_episodes_per_lambda": 20, "episodes": 50,
+                "runs": {"exact": {"seconds": exact_s, "job_seconds": exact_s + 50, "chosen_lambda": 1.0, "score": 52.1,
+                                   "success_rate": 1.0, "searched_with": "exact"},
+                         "auto": {"seconds": auto_s, "job_seconds": auto_s + 50, "chosen_lambda": 1.0, "score": 51.9,
+                                  "success_rate": 1.0, "searched_with": "faiss", "speedup_vs_exact": exact_s / auto_s,
+                                  **auto}}}
+
+    (tmp_path / "variant_1m.json").write_text(json.dumps(
+        run(400.0, 200.0, search_options={"warmup_queries": 1000, "target_recall": 0.999}, effort=16)))
+    (tmp_path / "variant_1m_loo.json").write_text(json.dumps(run(756.0, 328.0)))
+    lines = benchmark._variant_1m_section(tmp_path / "variant_1m.json", [])
+    text = "\n".join(lines)
+    assert "| exact | 400 | 450 | 1 | 52.1 | 100% |" in text and "| auto (faiss) | 200 | 250 | 1 | 51.9 | 100% |" in text
+    assert "faiss tuned on its first 1000 lookups (nprobe 16)" in text and "**2.0x**" in text
+    assert "`variant_1m_loo.json`), `auto` (faiss tuned leave-one-out): 328 s against 756 s exact (2.3x)" in text
+    assert "compare the two searches within one run" in text
