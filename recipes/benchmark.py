@@ -827,14 +827,17 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def _loo_search_note(results: dict) -> list[str]:
+def _loo_search_note(entries) -> list[str]:
     """A line naming the cells whose variant rows were evaluated with the faiss index tuned leave-one-out (rows of
-    100k memories or more cached before ``search.warmup_queries``), against 1-NN rows searched exactly."""
+    100k memories or more cached before ``search.warmup_queries``), against 1-NN rows searched exactly.
+
+    ``entries``: ``(cell_json, method, rows)`` triples; the variants are ``mcnn_interp*`` and ``*_interp``."""
     from torchrl_mcnn.memories.search import AUTO_EXACT_MAX_POINTS
 
-    old = sorted({" ".join(_cell_name(json.loads(c))) for (c, key), (_, rs) in results.items()
-                  if key.startswith("mcnn_interp") and any(r.get("n_train", 0) >= AUTO_EXACT_MAX_POINTS
-                                                          and "eval_search_options" not in r for r in rs)})
+    old = sorted({" ".join(_cell_name(json.loads(c))) for c, key, rs in entries
+                  if (key.startswith("mcnn_interp") or key.endswith("_interp"))
+                  and any(r.get("n_train", 0) >= AUTO_EXACT_MAX_POINTS and "eval_search_options" not in r
+                          for r in rs)})
     if not old:
         return []
     return ["", f"- Searched with the faiss index tuned leave-one-out (the earlier `search.backend=auto` at 100k memories "
@@ -911,7 +914,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             seeds = ", ".join(_fmt(x) for x in st["per_seed"]) if len(st["per_seed"]) > 1 else "–"
             lines.append(f"| {task} | {size} | {label} | {_fmt(st['mean'])} ± {_fmt(st['se'])} | {seeds} | "
                          f"{_fmt(100 * st['success'], 0)}% | {chosen} |")
-    lines += _loo_search_note(results)
+    lines += _loo_search_note((c, key, rs) for (c, key), (_, rs) in results.items())
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
     if (de10, "mlp_bc") in results and default:
@@ -1697,6 +1700,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                     f"{_fmt(s['mean'])} ± {_fmt(s['se'])} | – | {', '.join(_fmt(x) for x in s['per_seed'])} | – | "
                     f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | "
                     f"{_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | – | – |")
+    lines += _loo_search_note((c, m, rs) for (c, m), (rs, _, _) in stats.items())
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     for c in cells:
         cname = " ".join(_cell_name(json.loads(c)))

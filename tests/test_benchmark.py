@@ -422,18 +422,20 @@ def test_select_report_names_the_cells_searched_with_the_leave_one_out_index():
 
     old = {"n_train": 100_000}
     new = {"n_train": 1_000_000, "eval_search": "auto", "eval_search_options": {"warmup_queries": 1000}}
-    results = {
-        (cell(task="pointmaze-umaze", num_steps=100_000), "mcnn_interp_rollout"): ({}, [old, old]),
-        (cell(task="pointmaze-umaze", num_steps=100_000), "nn1"): ({}, [old]),
-        (cell(task="pointmaze-medium", num_steps=1_000_000), "mcnn_interp_holdout"): ({}, [new]),
-        (cell(task="pointmaze-medium", num_steps=10_000), "mcnn_interp_rollout"): ({}, [{"n_train": 10_000}]),
-        (cell(task="door-expert", num_episodes=10), "mcnn_interp_rollout"): ({}, [{"n_train": 2000}]),
-    }
-    lines = benchmark._loo_search_note(results)
+    entries = [
+        (cell(task="pointmaze-umaze", num_steps=100_000), "mcnn_interp_rollout", [old, old]),
+        (cell(task="pointmaze-umaze", num_steps=100_000), "nn1", [old]),
+        (cell(task="pointmaze-medium", num_steps=1_000_000), "mcnn_interp_holdout", [new]),
+        (cell(task="pointmaze-medium", num_steps=10_000), "mcnn_interp_rollout", [{"n_train": 10_000}]),
+        (cell(task="door-expert", num_episodes=10), "mcnn_interp_rollout", [{"n_train": 2000}]),
+    ]
+    lines = benchmark._loo_search_note(entries)
     assert len(lines) == 2 and "pointmaze-umaze 100k steps" in lines[1]
     assert "pointmaze-medium" not in lines[1] and "door-expert" not in lines[1]
-    del results[(cell(task="pointmaze-umaze", num_steps=100_000), "mcnn_interp_rollout")]
-    assert benchmark._loo_search_note(results) == []
+    assert benchmark._loo_search_note(entries[1:]) == []
+    # a backbone's variant is named too
+    backbone = [(cell(task="pointmaze-medium", num_steps=100_000), "diffusion_interp", [old])]
+    assert "pointmaze-medium 100k steps" in benchmark._loo_search_note(backbone)[1]
 
 
 def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
