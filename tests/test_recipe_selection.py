@@ -216,9 +216,11 @@ def test_search_backend_is_validated_and_used_by_every_evaluation(tmp_path, monk
     assert seen == ["ivf"] and bank.search_backend == "exact"  # restored, even when the evaluation fails
 
     # search.warmup_queries and search.target_recall reach the evaluation's index
-    cfg["search"] = {"backend": "ivf", "warmup_queries": 7, "target_recall": 0.95}
+    cfg["search"] = {"backend": "ivf", "warmup_queries": 7.0, "target_recall": 0.95}  # 7.0: a yaml float
     utils.validate_config(cfg)
     assert utils.search_options(cfg) == {"warmup_queries": 7, "target_recall": 0.95}
+    assert isinstance(utils.search_options(cfg)["warmup_queries"], int)
+    assert utils.search_options({"search": {"backend": "auto"}}) == {}  # unset: the index's own defaults
     indices = []
 
     def fake_evaluate_2(policy, task, **kwargs):
