@@ -2,8 +2,9 @@
 
 For one cell and training seed, the recipe's leave-episodes-out folds (``select.folds``) train MLP-BC on the other
 episodes and score every ``(k, lambda)`` variant candidate, at every snapshot, on the held-out episodes by two
-criteria: the mean squared action error (the recipe's ``select.mode=holdout``) and the mean absolute error (a robust
-error, which a conditional mean does not minimise when the demonstrations are multi-modal). Each is then compared
+criteria (``utils.holdout_table``, once with each ``metric``): the mean squared action error (the recipe's
+``select.mode=holdout``) and the mean absolute error (a robust error, which a conditional mean does not minimise when
+the demonstrations are multi-modal). Each is then compared
 with the validation-rollout scores of the same candidates, at the stopping step rollout selection chose, as cached by
 the select grid (``benchmarks/results/grid.jsonl``, ``--val-seeds per_seed``, input ``none``): Spearman's rank
 correlation over the candidates, and the validation score of each criterion's pick. No eval seed is read.
@@ -17,22 +18,16 @@ Appends one record per run to ``results/holdout_criteria.jsonl``.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 from pathlib import Path
 
 import torch
 from _recipes import benchmark, utils
-from tensordict import TensorDict
-
-from torchrl_mcnn.functional import squash
-from torchrl_mcnn.modules.mcnn import knn_memory_term
-from torchrl_mcnn.selection import leave_episodes_out, nearest_memories
 
 HERE = Path(__file__).resolve().parent
 
-CRITERIA = {"mse": lambda e: e.pow(2).mean(), "mae": lambda e: e.abs().mean()}
+CRITERIA = ("mse", "mae")  # selection.variant_action_errors' metrics
 
 
 def _spearman(x: list[float], y: list[float]) -> float:
@@ -55,47 +50,10 @@ def _spearman(x: list[float], y: list[float]) -> float:
 
 
 def holdout_errors(ds, cfg, seed: int) -> dict[str, dict[str, float]]:
-    """``{candidate_key(k, lambda, step): {criterion: error}}``, pooled over the folds (weighted by held-out rows)."""
-    episodes = ds.data["episode"]
-    ks = sorted({k for k, _ in utils.variant_candidates(cfg)})
-    lambdas = list(dict.fromkeys(lam for _, lam in utils.variant_candidates(cfg)))
-    total: dict[str, dict[str, float]] = {}
-    rows_sum = 0
-    for f, (train, held) in enumerate(leave_episodes_out(episodes, int(cfg["select"]["folds"]), seed=seed)):
-        sub = utils.Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max,
-                            int(episodes[train].unique().numel()))
-        policy, loss, _ = utils.make_policy("mlp_bc", sub, cfg, seed=seed * 100 + f)  # the recipe's fold seeds
-        rb = utils.make_replay_buffer(sub, cfg, "mlp_bc", seed=seed)
-        rows = held.nonzero().squeeze(-1)
-        held_obs, held_act, n = ds.obs[rows], ds.act[rows], int(rows.numel())
-        search: dict = {}
-
-        def fold_errors(step, policy=policy, sub=sub, held_obs=held_obs, held_act=held_act, n=n, search=search):
-            variant = utils.make_variant(policy, sub.obs, sub.act, k=1, lamda=0.0,
-                                         temperature=float(cfg["interp"]["temperature"]))
-            if not search:
-                search["neighbours"] = nearest_memories(variant, sub.obs, held_obs, max(ks))
-            idx, dist = search["neighbours"]
-            blend = variant.blend
-            with torch.no_grad():
-                neighbour_actions = blend.action_scaler.normalize(sub.act.to(sub.obs.dtype)[idx])
-                td = TensorDict({"observation": held_obs}, [n])
-                raw = variant.backbone(variant.observation_scaler(td)).get(blend.in_keys[2])
-                network = float(blend.lipschitz) * squash(raw, blend.squash)
-                target = blend.action_scaler.normalize(held_act)
-                for k, lam in itertools.product(ks, lambdas):
-                    a_m, w = knn_memory_term(neighbour_actions[:, :k], dist[:, :k], float(lam), blend.temperature)
-                    err = a_m * w + (1 - w) * network - target
-                    entry = total.setdefault(utils.candidate_key(k, lam, step), dict.fromkeys(CRITERIA, 0.0))
-                    for name, fn in CRITERIA.items():
-                        entry[name] += float(fn(err)) * n
-            return {}
-
-        utils.train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
-                           eval_fn=fold_errors, eval_interval=int(cfg["select"]["interval"]), progress=False,
-                           resume=False)
-        rows_sum += n
-    return {key: {name: v / rows_sum for name, v in e.items()} for key, e in total.items()}
+    """``{candidate_key(k, lambda, step): {criterion: error}}``: the recipe's holdout table once per criterion (the
+    same folds and seeds, so the same networks)."""
+    tables = {name: utils.holdout_table(ds, cfg, seed, metric=name) for name in CRITERIA}
+    return {key: {name: tables[name][key] for name in CRITERIA} for key in tables[CRITERIA[0]]}
 
 
 def main(argv: list[str] | None = None) -> dict:

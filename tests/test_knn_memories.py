@@ -193,6 +193,10 @@ def test_variant_action_errors_match_the_actor(data):
         cand.backbone.load_state_dict(base.backbone.state_dict())
         pred = cand(TensorDict({"observation": q}, [len(q)]))["action"]
         assert err == pytest.approx(float((pred - held_act).pow(2).mean()), rel=1e-4, abs=1e-7)
+        mae = variant_action_errors(base, obs[200:], act[200:], q, held_act, ks=(k,), lambdas=(lam,), metric="mae")
+        assert mae[(k, lam)] == pytest.approx(float((pred - held_act).abs().mean()), rel=1e-4, abs=1e-7)
+    with pytest.raises(ValueError, match="metric must be one of mse, mae, got 'rmse'"):
+        variant_action_errors(base, obs[200:], act[200:], q, held_act, metric="rmse")
     assert choose_candidate(errors, higher_is_better=False) == min(errors, key=errors.get)
     assert choose_candidate({"a": 1.0, "b": 1.0}, higher_is_better=True) == "a"
     # a search done once (nearest_memories) gives exactly the same errors; a wrong-shaped one is refused

@@ -29,6 +29,7 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
 from tensordict import TensorDict
@@ -40,6 +41,9 @@ from torchrl_mcnn.modules.mcnn import MCNNActor, knn_memory_term
 __all__ = ["leave_episodes_out", "variant_action_errors", "nearest_memories", "choose_candidate", "SELECTION_MODES"]
 
 logger = logging.getLogger(__name__)
+
+#: Held-out action errors :func:`variant_action_errors` can score (of the difference prediction - target).
+_METRICS = {"mse": lambda e: e.pow(2).mean(), "mae": lambda e: e.abs().mean()}
 
 #: How the recipe chooses lambda, k and the stopping step.
 SELECTION_MODES = ("rollout", "holdout")
@@ -86,6 +90,7 @@ def variant_action_errors(
     ks: Sequence[int] = (1, 10),
     lambdas: Sequence[float] = (0.0, 0.3, 1.0, 3.0, 10.0, 1e9),
     neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
+    metric: Literal["mse", "mae"] = "mse",
 ) -> dict[tuple[int, float], float]:
     """Held-out action error of every ``(k, lambda)`` variant built around ``actor``'s network.
 
@@ -98,13 +103,17 @@ def variant_action_errors(
             :func:`nearest_memories` with the same memories and queries. The search depends on neither the
             network nor lambda, so one search serves every snapshot of a fold (at a million points it is
             what costs). Default: searched here.
+        metric: ``"mse"`` (mean squared error, the recipe's criterion) or ``"mae"`` (mean absolute error).
 
     Returns:
-        ``{(k, lambda): mean squared error in normalized action units}``.
+        ``{(k, lambda): mean squared (or absolute) error in normalized action units}``.
 
     Raises:
-        ValueError: if ``max(ks)`` exceeds the number of memories, or ``neighbours`` has the wrong shape.
+        ValueError: if ``max(ks)`` exceeds the number of memories, ``neighbours`` has the wrong shape, or the
+            metric is unknown.
     """
+    if metric not in _METRICS:
+        raise ValueError(f"variant_action_errors: metric must be one of {', '.join(_METRICS)}, got {metric!r}.")
     if max(ks) > memory_observations.shape[0]:
         raise ValueError(f"variant_action_errors: k={max(ks)} but only {memory_observations.shape[0]} memories.")
     blend = actor.blend
@@ -133,7 +142,7 @@ def variant_action_errors(
         for k, lam in itertools.product(ks, lambdas):
             a_m, w = knn_memory_term(neighbours[:, :k], dist[:, :k], float(lam), blend.temperature)
             pred = a_m * w + (1 - w) * network
-            errors[(int(k), float(lam))] = float((pred - target).pow(2).mean())
+            errors[(int(k), float(lam))] = float(_METRICS[metric](pred - target))
     return errors
 
 

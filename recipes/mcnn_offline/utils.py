@@ -1190,13 +1190,14 @@ def _with_input_norm(cfg: Mapping[str, Any], norm: str) -> dict:
 
 
 def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False,
-                  method: str = "mlp_bc") -> dict[str, float]:
+                  method: str = "mlp_bc", metric: str = "mse") -> dict[str, float]:
     """Held-out action error of every (k, lambda, step) candidate, from leave-episodes-out folds.
 
     For each fold the network of ``method`` (an MLP-BC-type method of :data:`SELECTED_METHODS`) is trained
     on the other episodes, with the same settings as the real run;
     at every ``select.interval`` steps each variant candidate, with the other episodes' points as
-    memories, is scored by its mean squared action error (normalized units) on the held-out episodes.
+    memories, is scored by its mean squared action error (normalized units; ``metric="mae"``: the mean
+    absolute error) on the held-out episodes.
     The fold errors are averaged, weighted by the number of held-out rows. No rollout is run and no
     evaluation or validation seed is read.
     """
@@ -1233,7 +1234,7 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
             # lamda 1e9 with k = 1 is the network alone (held-out points are not memories): MLP-BC's own error
             errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=sorted({1, *ks}),
                                          lambdas=list(dict.fromkeys([*lambdas, NETWORK_ONLY])),
-                                         neighbours=search["neighbours"])
+                                         neighbours=search["neighbours"], metric=metric)
             for (k, lam), e in errs.items():
                 key = candidate_key(k, lam, step)
                 total[key] = total.get(key, 0.0) + e * n_held
