@@ -157,6 +157,57 @@ def test_actor_warmup_keeps_the_actor_through_the_first_batches(datasets_path, t
     assert any(not torch.equal(end[k], start[k]) for k in start if "qvalue_network_params" in k)
 
 
+def test_a_signal_during_an_online_evaluation_is_rerun_on_resume(datasets_path, tmp_path):
+    """A Ctrl-C during the evaluation at frame 200 keeps frame 200 in the checkpoint and marks the evaluation
+    pending; the resumed run evaluates frame 200 first, from the RNG it started with, so its history and weights
+    are those of the run that was not interrupted."""
+    import os
+    import signal
+    import time
+
+    def fresh(name):
+        cfg = _cfg(tmp_path, name, actor="mlp", loss="td3bc", eval={"interval": 200}, logger={"backend": ""})
+        torch.manual_seed(0)
+        ds = utils.offline.make_dataset(cfg)
+        rb = utils.make_replay_buffer(cfg, utils.make_offline_buffer(cfg, ds))
+        env = utils.make_env(ds.task)
+        agent = utils.make_agent(cfg, ds, env.action_spec)
+        env.close()
+        return cfg, ds, agent, rb
+
+    def make_eval(agent, interrupt_at=None):
+        def eval_fn(frames, grad_steps):
+            with torch.no_grad():
+                total = float(sum(p.sum() for p in agent.policy.parameters()))
+            record = {"normalized_mean": total, "draw": torch.rand(()).item(), "success_rate": 0.0}
+            if frames == interrupt_at:
+                torch.rand(5)
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(60)
+            return record
+        return eval_fn
+
+    cfg, ds, agent, rb = fresh("a")
+    torch.manual_seed(3)
+    _, expected = utils.fine_tune(cfg, ds, agent, rb, run_dir=tmp_path / "a", eval_fn=make_eval(agent))
+    cfg, ds, agent, rb = fresh("b")
+    torch.manual_seed(3)
+    with pytest.raises(KeyboardInterrupt):
+        utils.fine_tune(cfg, ds, agent, rb, run_dir=tmp_path / "b", eval_fn=make_eval(agent, interrupt_at=200))
+    mid = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert mid["counters"]["frames"] == 200 and mid["eval_pending"] and [r["frames"] for r in mid["history"]] == [0]
+    cfg, ds, agent, rb = fresh("b")
+    torch.manual_seed(999)
+    _, resumed = utils.fine_tune(cfg, ds, agent, rb, run_dir=tmp_path / "b", eval_fn=make_eval(agent))
+    assert [r["frames"] for r in resumed] == [r["frames"] for r in expected] == [0, 200, 400]
+    for got, want in zip(resumed, expected, strict=True):
+        assert (got["normalized_mean"], got["draw"]) == (want["normalized_mean"], want["draw"]), got["frames"]
+    a, b = (utils.read_checkpoint(tmp_path / n / "checkpoint.pt") for n in "ab")
+    for key, value in a["loss"].items():
+        torch.testing.assert_close(b["loss"][key], value, rtol=0, atol=0, msg=key)
+    assert not b["eval_pending"]
+
+
 def _weights(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items() if isinstance(v, torch.Tensor)}
 

@@ -105,6 +105,9 @@ def test_early_stopped_bc_restores_the_chosen_snapshot(datasets_path, tmp_path):
     chosen, info = utils.select_policy("mlp_bc", policy, ds, cfg, 0, snaps, {30: 5.0, 60: 1.0})
     assert info["chosen"] == {"step": 30}
     assert all(torch.equal(chosen.state_dict()[k], v) for k, v in at30.items())
+    with pytest.raises(RuntimeError, match=r"Snapshot steps \[30\] in .*snaps' have no validation score.*"
+                                           r"checkpoint\.resume=false"):
+        utils.select_policy("mlp_bc", policy, ds, cfg, 0, snaps, {60: 1.0})
 
 
 def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):

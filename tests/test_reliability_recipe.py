@@ -362,26 +362,52 @@ def test_signals_during_a_step_and_during_the_save_do_not_lose_the_checkpoint(ma
     _assert_same(_weights(tmp_path / "a" / "checkpoint.pt"), _weights(tmp_path / "b" / "checkpoint.pt"))
 
 
-def test_a_signal_during_evaluation_stops_it_at_once_and_keeps_the_step(maze_task, tmp_path):
+def test_a_signal_during_evaluation_stops_it_at_once_and_the_resumed_run_evaluates_that_step(maze_task, tmp_path):
+    # CI caught this: a signal during the evaluation at a snapshot step left the snapshot without its validation
+    # score, and the resumed run's selection failed with KeyError. The resumed run now evaluates that step first.
     cfg = _cfg(tmp_path, maze_task)
     ds = utils.make_dataset(cfg)
-    torch.manual_seed(0)
-    policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=0)
-    rb = utils.make_replay_buffer(ds, cfg, "mlp_bc")
+
+    def fresh():
+        torch.manual_seed(0)
+        policy, loss, _ = utils.make_policy("mlp_bc", ds, cfg, seed=0)
+        return policy, loss, utils.make_replay_buffer(ds, cfg, "mlp_bc")
+
+    def eval_fn(step):  # uses the global RNG, as rollouts may: the resumed run must draw the same numbers
+        with torch.no_grad():
+            total = float(sum(p.sum() for p in policy.parameters()))
+        return {"normalized_mean": total, "draw": torch.rand(()).item()}
+
+    kw = dict(steps=30, lr=3e-4, eval_interval=5, progress=False)
+    policy, loss, rb = fresh()
+    torch.manual_seed(7)
+    expected = utils.train_policy(policy, loss, rb, run_dir=tmp_path / "a", eval_fn=eval_fn, **kw)
 
     def slow_eval(step):  # an evaluation that would take a minute
+        record = eval_fn(step)
         if step == 10:
+            torch.rand(5)  # half-way through: RNG drawn that the resumed run must not skip
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(60)
-        return {"normalized_mean": 0.0}
+        return record
 
+    policy, loss, rb = fresh()
+    torch.manual_seed(7)
     t0 = time.perf_counter()
     with pytest.raises(KeyboardInterrupt):
-        utils.train_policy(policy, loss, rb, steps=30, lr=3e-4, run_dir=tmp_path / "b", eval_fn=slow_eval,
-                           eval_interval=5, progress=False)
+        utils.train_policy(policy, loss, rb, run_dir=tmp_path / "b", eval_fn=slow_eval, **kw)
     assert time.perf_counter() - t0 < 30
     state = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 10 and [h["step"] for h in state["history"]] == [5]
+    assert state["step"] == 10 and [h["step"] for h in state["history"]] == [5] and state["eval_pending"]
+
+    policy, loss, rb = fresh()
+    torch.manual_seed(999)  # the checkpoint restores the RNG from before the interrupted evaluation
+    resumed = utils.train_policy(policy, loss, rb, run_dir=tmp_path / "b", eval_fn=eval_fn, **kw)
+    assert [h["step"] for h in resumed] == [5, 10, 15, 20, 25, 30]
+    for got, want in zip(resumed, expected, strict=True):
+        assert (got["normalized_mean"], got["draw"]) == (want["normalized_mean"], want["draw"]), got["step"]
+    _assert_same(_weights(tmp_path / "a" / "checkpoint.pt"), _weights(tmp_path / "b" / "checkpoint.pt"))
+    assert not torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["eval_pending"]
 
 
 def test_two_quick_ctrl_c_keep_the_checkpoint_and_the_resumed_run_matches(maze_task, datasets_path, tmp_path):

@@ -788,13 +788,15 @@ def write_checkpoint_file(path: Path, state: Mapping[str, Any]) -> None:
 
 
 def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict],
-                    config: Mapping[str, Any] | None = None) -> None:
+                    config: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None,
+                    eval_pending: bool = False) -> None:
     """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG, config.
 
     Every value is a tensor or a plain container, so :func:`read_checkpoint` loads it with
     ``torch.load(weights_only=True)``. The file is written next to ``path``, flushed to disk and
     renamed over it (:func:`write_checkpoint_file`): a crash or a signal leaves the previous checkpoint or the
-    new one, never half of one.
+    new one, never half of one. ``rng`` (default: the RNG now) and ``eval_pending`` are for a signal during the
+    evaluation at ``step``: the RNG from before it, and a mark that the resumed run evaluates ``step`` first.
     """
     state = {
         "format": CHECKPOINT_FORMAT,
@@ -802,9 +804,10 @@ def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list
         "policy": policy.state_dict(),
         "loss": loss.state_dict() if loss is not None else None,
         "optim": optim.state_dict() if optim is not None else None,
-        "rng": GlobalRNGState().state_dict(),
+        "rng": dict(rng) if rng is not None else GlobalRNGState().state_dict(),
         "history": _plain(history),
         "config": _plain(config) if config is not None else None,
+        "eval_pending": bool(eval_pending),
     }
     write_checkpoint_file(path, state)
 
@@ -851,8 +854,11 @@ def read_checkpoint(path: Path, *, keys: tuple[str, ...] = _CHECKPOINT_KEYS, fmt
 
 
 def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
-                    config: Mapping[str, Any] | None = None) -> tuple[int, list[dict]]:
+                    config: Mapping[str, Any] | None = None, with_pending: bool = False):
     """Restores what :func:`save_checkpoint` wrote; returns ``(step, history)``.
+
+    With ``with_pending``, ``(step, history, eval_pending)``: whether the evaluation at ``step`` was interrupted
+    (checkpoints written before the mark read ``False``).
 
     Raises:
         RuntimeError: see :func:`read_checkpoint`; or the weights do not fit ``policy``/``loss``/``optim``.
@@ -882,6 +888,8 @@ def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
             f"memory setting?): {first}. Pass checkpoint.resume=false or a new run_dir=..."
         ) from err
     GlobalRNGState().load_state_dict(state["rng"])
+    if with_pending:
+        return int(state["step"]), list(state["history"]), bool(state.get("eval_pending", False))
     return int(state["step"]), list(state["history"])
 
 
@@ -924,22 +932,43 @@ def train_policy(
     else:
         raise ValueError(f"optimizer={optimizer!r}; use 'adam' or 'adamw'.")
     ckpt = run_dir / "checkpoint.pt" if run_dir is not None else None
-    start, history = 0, []
+    start, history, eval_pending = 0, [], False
     if resume and ckpt is not None and ckpt.exists():
-        start, history = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim, lr=lr, config=config)
-        logger.info("resumed from %s at step %d", ckpt, start)
+        start, history, eval_pending = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim, lr=lr,
+                                                       config=config, with_pending=True)
+        logger.info("resumed from %s at step %d%s", ckpt, start,
+                    " (its evaluation was interrupted: it runs first)" if eval_pending else "")
     step = start
     stop = steps if max_steps_this_call is None else min(steps, start + max_steps_this_call)
     logger.info("training from step %d to %d", start, stop)
+    rng_before_eval = None  # set while an evaluation runs: a signal then saves the RNG from before it
 
     def save() -> None:
         if ckpt is not None:
-            save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history, config=config)
+            save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history, config=config,
+                            rng=rng_before_eval, eval_pending=rng_before_eval is not None)
+
+    def evaluate() -> None:
+        nonlocal rng_before_eval
+        rng_before_eval = GlobalRNGState().state_dict()
+        try:
+            with stopper.interruptible():
+                record = eval_fn(step)
+        except BaseException as err:  # a signal may surface as another error inside the env/tensordict
+            if stopper.requested is None:
+                raise
+            raise KeyboardInterrupt(f"signal {stopper.requested} during evaluation") from err
+        record["step"] = step
+        record["train_seconds"] = time.perf_counter() - t0
+        history.append(record)
+        rng_before_eval = None
 
     bar = tqdm(total=steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     t0 = time.perf_counter()
     with GracefulExit() as stopper:
         try:
+            if eval_pending and eval_fn is not None:  # the evaluation a signal stopped, with the RNG it started from
+                evaluate()
             while step < stop:
                 if stopper.requested is not None:
                     raise KeyboardInterrupt(f"signal {stopper.requested}")
@@ -955,16 +984,7 @@ def train_policy(
                     log_fn({k: float(v.detach().float().mean()) for k, v in out.items()}, step)
                     bar.set_postfix(loss=f"{total.item():.4f}")
                 if eval_fn is not None and eval_interval and (step % eval_interval == 0 or step == steps):
-                    try:
-                        with stopper.interruptible():
-                            record = eval_fn(step)
-                    except BaseException as err:  # a signal may surface as another error inside the env/tensordict
-                        if stopper.requested is None:
-                            raise
-                        raise KeyboardInterrupt(f"signal {stopper.requested} during evaluation") from err
-                    record["step"] = step
-                    record["train_seconds"] = time.perf_counter() - t0
-                    history.append(record)
+                    evaluate()
                 if ckpt is not None and checkpoint_interval and step % checkpoint_interval == 0:
                     save()
         except KeyboardInterrupt:
@@ -1277,6 +1297,12 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
             scores = {st: table[candidate_key(1, NETWORK_ONLY, st)] for st in grid}
             chosen = {"step": choose_candidate(scores, higher_is_better=False)}
     elif mode == "rollout":
+        unscored = [st for st in steps if st not in val_scores] if early else []
+        if unscored:  # checkpoints from before ``eval_pending`` could resume past an interrupted evaluation
+            raise RuntimeError(
+                f"Snapshot steps {unscored} in {str(snapshots.folder)!r} have no validation score (select.mode=rollout): "
+                f"their evaluation was interrupted and not rerun. Pass checkpoint.resume=false or a new run_dir=..."
+            )
         chosen = {"step": choose_candidate({st: val_scores[st] for st in steps}, higher_is_better=True)
                   if early else last}
         info["validation_bc"] = {str(k): v for k, v in val_scores.items()}

@@ -647,9 +647,13 @@ def _load_online_state(rb: OfflineToOnlineReplayBuffer, state: Mapping[str, Any]
 
 
 def save_checkpoint(path: Path, *, phase: str, counters: Mapping[str, int], agent: Agent,
-                    rb: OfflineToOnlineReplayBuffer, history: list[dict], config: Mapping[str, Any]) -> None:
+                    rb: OfflineToOnlineReplayBuffer, history: list[dict], config: Mapping[str, Any],
+                    rng: Mapping[str, Any] | None = None, eval_pending: bool = False) -> None:
     """Writes, atomically and weights-only: the phase, the step counters, the loss (actor, critics, target
-    networks, the grown bank), the optimizer, the online buffer's contents, the RNG states and the config."""
+    networks, the grown bank), the optimizer, the online buffer's contents, the RNG states and the config.
+
+    ``rng`` and ``eval_pending`` are for a signal during the evaluation at ``counters["frames"]``: the RNG from
+    before it, and a mark that the resumed run evaluates there first."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "phase": phase,
@@ -657,10 +661,11 @@ def save_checkpoint(path: Path, *, phase: str, counters: Mapping[str, int], agen
         "loss": agent.loss.state_dict(),
         "policy": agent.policy.state_dict(),
         "optim": agent.optim.state_dict(),
-        "rng": GlobalRNGState().state_dict(),
+        "rng": dict(rng) if rng is not None else GlobalRNGState().state_dict(),
         "history": offline._plain(history),
         "online": _online_state(rb),
         "config": offline._plain(config),
+        "eval_pending": bool(eval_pending),
     }
     offline.write_checkpoint_file(path, state)
 
@@ -670,8 +675,12 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return offline.read_checkpoint(path, keys=_CHECKPOINT_KEYS, fmt=CHECKPOINT_FORMAT, what="the online recipe")
 
 
-def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer) -> tuple[str, dict, list]:
-    """Restores what :func:`save_checkpoint` wrote; returns ``(phase, counters, history)``."""
+def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer,
+                    with_pending: bool = False) -> tuple:
+    """Restores what :func:`save_checkpoint` wrote; returns ``(phase, counters, history)``.
+
+    With ``with_pending``, also whether the evaluation at ``counters["frames"]`` was interrupted (older
+    checkpoints read ``False``)."""
     state = read_checkpoint(path)
     try:
         agent.loss.load_state_dict(state["loss"])
@@ -682,6 +691,8 @@ def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer
                            f"checkpoint.resume=false or a new run_dir=...") from err
     _load_online_state(rb, state["online"])
     GlobalRNGState().load_state_dict(state["rng"])
+    if with_pending:
+        return state["phase"], dict(state["counters"]), list(state["history"]), bool(state.get("eval_pending", False))
     return state["phase"], dict(state["counters"]), list(state["history"])
 
 
@@ -709,15 +720,20 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
     ckpt = run_dir / "checkpoint.pt" if run_dir is not None else None
     counters = {"offline_steps": 0, "grad_steps": 0, "frames": 0, "batches": 0}
     phase, history = "offline", []  # the phase is saved for the reader; resuming decides from the counters
+    eval_pending = False
     if cfg["checkpoint"]["resume"] and ckpt is not None and ckpt.exists():
-        phase, counters, history = load_checkpoint(ckpt, agent=agent, rb=rb)
-        logger.info("resumed from %s: phase %s, %s", ckpt, phase, counters)
+        phase, counters, history, eval_pending = load_checkpoint(ckpt, agent=agent, rb=rb, with_pending=True)
+        logger.info("resumed from %s: phase %s, %s%s", ckpt, phase, counters,
+                    " (its evaluation was interrupted: it runs first)" if eval_pending else "")
     if agent.schedule is not None:  # lambda follows the online batches (the blend's buffer is also in the weights)
         agent.schedule.load_state_dict({**agent.schedule.state_dict(), "t": counters["batches"]})
 
+    rng_before_eval = None  # set while an evaluation runs: a signal then saves the RNG from before it
+
     def save() -> None:
         if ckpt is not None:
-            save_checkpoint(ckpt, phase=phase, counters=counters, agent=agent, rb=rb, history=history, config=cfg)
+            save_checkpoint(ckpt, phase=phase, counters=counters, agent=agent, rb=rb, history=history, config=cfg,
+                            rng=rng_before_eval, eval_pending=rng_before_eval is not None)
 
     off_steps, frames_total = int(cfg["offline"]["steps"]), int(cfg["online"]["frames"])
     off_objective = cfg["offline"]["objective"]
@@ -729,9 +745,13 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
     t0 = time.perf_counter()
 
     def evaluate(frames: int) -> None:
-        record = eval_fn(frames, counters["grad_steps"])
+        nonlocal rng_before_eval
+        rng_before_eval = GlobalRNGState().state_dict()
+        with stopper.interruptible():
+            record = eval_fn(frames, counters["grad_steps"])
         record.update(frames=frames, grad_steps=counters["grad_steps"], wall_seconds=time.perf_counter() - t0)
         history.append(record)
+        rng_before_eval = None
 
     with offline.GracefulExit() as stopper:
         try:
@@ -758,9 +778,10 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
             if counters["frames"] == 0 and (eval_interval or frames_total == 0) and not any(
                 r["frames"] == 0 for r in history
             ):
-                with stopper.interruptible():
-                    evaluate(0)  # the offline score, online step 0
+                evaluate(0)  # the offline score, online step 0
                 save()
+            elif eval_pending and counters["frames"] > 0:  # the evaluation a signal stopped, from the RNG before it
+                evaluate(counters["frames"])
             # --- online phase
             if counters["frames"] < frames_total:
                 collector = make_collector(cfg, ds, agent, counters["frames"], frames_total)
@@ -790,8 +811,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                                     "offline_fraction": offline_fraction(cfg, counters["frames"])},
                                    counters["grad_steps"])
                         if eval_interval and counters["frames"] % eval_interval == 0:
-                            with stopper.interruptible():
-                                evaluate(counters["frames"])
+                            evaluate(counters["frames"])
                         if ckpt_interval and counters["frames"] % ckpt_interval == 0:
                             save()
                         calls += 1
