@@ -56,6 +56,8 @@ ROWS: dict[str, dict] = {
                                            "select": "holdout"}},
     "mcnn_iql": {"actor": "mcnn", "loss": "iql"},
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
+    "mcnn_cql": {"actor": "mcnn", "loss": "cql"},
+    "mlp_cql": {"actor": "mlp_tanh", "loss": "cql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
                  "optim": {"tau": 0.001}, "network": {"input_norm": "none"}, "critic": {"input_norm": "none"},
                  "anneal": "half"},

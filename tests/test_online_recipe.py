@@ -52,8 +52,9 @@ def _cfg(tmp_path, name="run", **over):
 
 
 # the probabilistic MCNN actor's runs took 60-100 s on the loaded 2-core machine (its losses: tests/test_online.py)
-COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"),
-          pytest.param("mcnn", "iql", marks=pytest.mark.slow), pytest.param("mcnn", "sac", marks=pytest.mark.slow)]
+COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mlp_tanh", "cql"),
+          pytest.param("mcnn", "iql", marks=pytest.mark.slow), pytest.param("mcnn", "sac", marks=pytest.mark.slow),
+          pytest.param("mcnn", "cql", marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize(("actor", "loss"), COMBOS)
@@ -101,6 +102,33 @@ def test_offline_bc_objective_clones_the_demonstrations(datasets_path, tmp_path,
     assert critic and any(not torch.equal(state[k], v) for k, v in critic.items())  # the critics were trained
     for k, v in alpha.items():
         assert torch.equal(state[k], v), k
+
+
+@pytest.mark.parametrize("actor", ["mlp_tanh", pytest.param("mcnn", marks=pytest.mark.slow)])  # mcnn: ~50 s
+def test_cql_critic_steps_push_q_down_off_the_data_and_leave_the_actor(datasets_path, tmp_path, actor):
+    """``loss=cql``: critic-only steps (the warm-up's, the offline phase's) widen the gap between Q at the data's
+    actions and Q at uniform random actions, far more than the same steps without the penalty; the actor keeps
+    its weights (torchrl samples the penalty's policy actions with detached actor parameters)."""
+    def gap_after(weight):
+        cfg = _cfg(tmp_path, actor=actor, loss="cql", optim={"cql_weight": weight})
+        agent, rb = _agent(cfg)
+        torch.manual_seed(1)
+        batch = rb.sample(256)
+        actor_state = _weights(agent.actor)
+        for step in range(1, 101):
+            values = utils.update(agent, cfg, batch, step, train_actor=False)
+        assert all(math.isfinite(v) for v in values.values()) and "loss_cql" in values, values
+        assert all(torch.equal(agent.actor.state_dict()[k], v) for k, v in actor_state.items())
+        q = agent.loss.qvalue_network
+        with torch.no_grad(), agent.loss.qvalue_network_params[0].to_module(q):
+            at_data = q(batch.select("observation", "action").clone())["state_action_value"].mean()
+            rand = batch.select("observation", "action").clone()
+            rand["action"] = torch.rand_like(rand["action"]) * 2 - 1
+            at_random = q(rand)["state_action_value"].mean()
+        return float(at_data - at_random)
+
+    penalised, plain = gap_after(5.0), gap_after(0.0)
+    assert plain > 0 and penalised > 2 * plain, (penalised, plain)
 
 
 @pytest.mark.parametrize("objective", ["bc", "loss"])

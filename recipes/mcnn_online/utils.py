@@ -28,7 +28,7 @@ from torchrl.checkpoint import GlobalRNGState
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, AdditiveGaussianModule, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import IQLLoss, SACLoss, SoftUpdate, TD3BCLoss
+from torchrl.objectives import CQLLoss, IQLLoss, SACLoss, SoftUpdate, TD3BCLoss
 
 from torchrl_mcnn import MCNNActor, MLPBCActor
 from torchrl_mcnn.data import load_minari_tensordict
@@ -66,11 +66,12 @@ OFFLINE_CLONES = ("blend", "network")
 #: ``memory.select``: ``none`` uses ``memory.k`` / ``memory.lamda`` as given; ``holdout`` chooses them from the
 #: demonstrations alone, as the offline recipe's variant does with ``select.mode=holdout`` (:func:`select_memory_term`).
 MEMORY_SELECTIONS = ("none", "holdout")
-LOSSES = ("td3bc", "iql", "sac")
+LOSSES = ("td3bc", "iql", "sac", "cql")
 DETERMINISTIC_LOSSES = ("td3bc",)
 #: The (actor, loss) rows the recipe builds. ``mcnn`` with ``iql``/``sac`` needs the probabilistic MCNN actor.
 COMBINATIONS = {
     ("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mcnn", "iql"), ("mcnn", "sac"),
+    ("mlp_tanh", "cql"), ("mcnn", "cql"),
 }
 #: The transition keys both buffers hold (TED format): ``OfflineToOnlineReplayBuffer`` concatenates an offline and
 #: an online batch, so they must have exactly the same keys, shapes and dtypes. Everything else the collector
@@ -424,7 +425,7 @@ def _probabilistic_mcnn(mcnn: MCNNActor, cfg: Mapping[str, Any]):
 
 
 def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, Any] | None = None) -> Agent:
-    """The actor, critics, loss (torchrl's TD3BCLoss / IQLLoss / SACLoss), optimizer and target updater.
+    """The actor, critics, loss (torchrl's TD3BCLoss / IQLLoss / SACLoss / CQLLoss), optimizer and target updater.
 
     Every network has ``network.num_cells`` (actor) / ``critic.num_cells`` (critics) hidden units: the MCNN
     and MLP actors are the same 256-256 MLP, the MCNN one blended with its memories. ``selection``: the
@@ -476,6 +477,11 @@ def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, 
         loss = IQLLoss(actor, qvalue, value, temperature=float(optim_cfg["iql_temperature"]),
                        expectile=float(optim_cfg["iql_expectile"]), loss_function="l2")
         policy = actor
+    elif loss_name == "cql":  # conservative critics: Q pushed down off the data's actions (Kumar et al., 2020)
+        loss = CQLLoss(actor, qvalue, action_spec=action_spec, loss_function="l2",
+                       min_q_weight=float(optim_cfg.get("cql_weight", 1.0)),
+                       num_random=int(optim_cfg.get("cql_num_random", 10)))
+        policy = actor
     else:
         loss = SACLoss(actor, qvalue, action_spec=action_spec, loss_function="l2")
         policy = actor
@@ -517,7 +523,8 @@ def grow_memories(agent: Agent, batch: TensorDictBase) -> dict[str, int]:
 
 
 _LOSS_TERMS = {"td3bc": ("loss_actor", "loss_qvalue"), "iql": ("loss_actor", "loss_qvalue", "loss_value"),
-               "sac": ("loss_actor", "loss_qvalue", "loss_alpha")}
+               "sac": ("loss_actor", "loss_qvalue", "loss_alpha"),
+               "cql": ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha")}
 
 
 def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int, clone: str = "blend") -> torch.Tensor:
@@ -552,7 +559,7 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     """One gradient step on ``batch`` (step ``step`` counts from 1 across both phases).
 
     TD3+BC updates the actor and the target networks every ``optim.policy_delay`` steps (TD3's delay);
-    IQL and SAC every step. The losses' terms touch disjoint parameters (torchrl detaches the critic in
+    IQL, SAC and CQL every step. The losses' terms touch disjoint parameters (torchrl detaches the critic in
     the actor term), so one backward of their sum and one Adam step is the sum of separate updates.
     With ``objective="bc"`` (the offline phase's ``offline.objective``) the actor term is
     :func:`behaviour_cloning_loss` instead of the loss's actor term (and SAC's temperature is not trained),
