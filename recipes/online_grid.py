@@ -58,6 +58,8 @@ ROWS: dict[str, dict] = {
     "mlp_iql": {"actor": "mlp_tanh", "loss": "iql"},
     "mcnn_cql": {"actor": "mcnn", "loss": "cql"},
     "mlp_cql": {"actor": "mlp_tanh", "loss": "cql"},
+    "mcnn_calql": {"actor": "mcnn", "loss": "calql"},
+    "mlp_calql": {"actor": "mlp_tanh", "loss": "calql"},
     "sac_peer": {"actor": "mlp_tanh", "loss": "sac", "offline": {"steps": 0}, "online": {"utd": 0.064},
                  "optim": {"tau": 0.001}, "network": {"input_norm": "none"}, "critic": {"input_norm": "none"},
                  "anneal": "half"},

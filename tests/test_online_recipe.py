@@ -53,7 +53,7 @@ def _cfg(tmp_path, name="run", **over):
 
 # the probabilistic MCNN actor's runs took 60-100 s on the loaded 2-core machine (its losses: tests/test_online.py)
 COMBOS = [("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mlp_tanh", "cql"),
-          pytest.param("mcnn", "iql", marks=pytest.mark.slow), pytest.param("mcnn", "sac", marks=pytest.mark.slow),
+          ("mlp_tanh", "calql"), pytest.param("mcnn", "iql", marks=pytest.mark.slow), pytest.param("mcnn", "sac", marks=pytest.mark.slow),
           pytest.param("mcnn", "cql", marks=pytest.mark.slow)]
 
 
@@ -129,6 +129,25 @@ def test_cql_critic_steps_push_q_down_off_the_data_and_leave_the_actor(datasets_
 
     penalised, plain = gap_after(5.0), gap_after(0.0)
     assert plain > 0 and penalised > 2 * plain, (penalised, plain)
+
+
+def test_calql_buffers_hold_each_step_s_return_to_go(datasets_path, tmp_path):
+    """``loss=calql``: the offline buffer holds ``mc_return``, each demo's discounted return-to-go (reward scale
+    applied); the online batches get the same key, so the two halves concatenate (the end-to-end run above)."""
+    cfg = _cfg(tmp_path, actor="mlp_tanh", loss="calql", optim={"reward_scale": 0.5})
+    ds = utils.offline.make_dataset(cfg)
+    data = utils.make_offline_buffer(cfg, ds)[:]
+    assert "mc_return" in data.keys()
+    ends = data["next", "done"].flatten().nonzero().flatten().tolist()
+    assert len(ends) == 3 and ends[-1] == data.shape[0] - 1
+    start = 0
+    for end in ends:
+        g = 0.0
+        for t in range(end, start - 1, -1):
+            g = float(data["next", "reward"][t]) + 0.99 * g
+            assert float(data["mc_return"][t]) == pytest.approx(g, rel=1e-4, abs=1e-3), t
+        start = end + 1
+    assert "mc_return" not in utils.make_offline_buffer(_cfg(tmp_path, actor="mlp_tanh", loss="cql"), ds)[:].keys()
 
 
 @pytest.mark.parametrize("objective", ["bc", "loss"])

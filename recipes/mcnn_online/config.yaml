@@ -9,7 +9,7 @@ defaults:
   - override hydra/job_logging: stdout
 task: door-expert         # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
 actor: mcnn               # mcnn | mlp (deterministic, for td3bc) | mlp_tanh (TanhNormal MLP, for iql / sac)
-loss: td3bc               # td3bc | iql | sac | cql (torchrl's TD3BCLoss, IQLLoss, SACLoss, CQLLoss)
+loss: td3bc               # td3bc | iql | sac | cql (torchrl's TD3BCLoss, IQLLoss, SACLoss, CQLLoss) | calql (Cal-QL)
 download: false
 num_episodes: 5           # keep the first N episodes of the dataset (null: all)
 num_steps: null           # or the first N transitions (PointMaze: 10000)
@@ -82,8 +82,8 @@ optim:
   td3bc_alpha: 2.5
   iql_temperature: 3.0     # IQL's beta: 3 is its locomotion value; its official Adroit/Kitchen config uses 0.5
   iql_expectile: 0.7
-  cql_weight: 1.0          # cql: CQL's alpha (torchrl min_q_weight), the conservative penalty's weight
-  cql_num_random: 10      # cql: actions sampled per state (uniform and from the policy) for the penalty
+  cql_weight: 1.0          # cql, calql: CQL's alpha (torchrl min_q_weight), the conservative penalty's weight
+  cql_num_random: 10      # cql, calql: actions sampled per state (uniform and from the policy) for the penalty
   reward_scale: 1.0
 
 eval:

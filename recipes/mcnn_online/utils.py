@@ -66,12 +66,12 @@ OFFLINE_CLONES = ("blend", "network")
 #: ``memory.select``: ``none`` uses ``memory.k`` / ``memory.lamda`` as given; ``holdout`` chooses them from the
 #: demonstrations alone, as the offline recipe's variant does with ``select.mode=holdout`` (:func:`select_memory_term`).
 MEMORY_SELECTIONS = ("none", "holdout")
-LOSSES = ("td3bc", "iql", "sac", "cql")
+LOSSES = ("td3bc", "iql", "sac", "cql", "calql")
 DETERMINISTIC_LOSSES = ("td3bc",)
 #: The (actor, loss) rows the recipe builds. ``mcnn`` with ``iql``/``sac`` needs the probabilistic MCNN actor.
 COMBINATIONS = {
     ("mcnn", "td3bc"), ("mlp", "td3bc"), ("mlp_tanh", "iql"), ("mlp_tanh", "sac"), ("mcnn", "iql"), ("mcnn", "sac"),
-    ("mlp_tanh", "cql"), ("mcnn", "cql"),
+    ("mlp_tanh", "cql"), ("mcnn", "cql"), ("mlp_tanh", "calql"), ("mcnn", "calql"),
 }
 #: The transition keys both buffers hold (TED format): ``OfflineToOnlineReplayBuffer`` concatenates an offline and
 #: an online batch, so they must have exactly the same keys, shapes and dtypes. Everything else the collector
@@ -253,6 +253,19 @@ def common_keys(td: TensorDictBase) -> TensorDictBase:
     return out.apply(lambda x: x.float() if x.is_floating_point() else x)
 
 
+def with_mc_return(data: TensorDictBase, cfg: Mapping[str, Any]) -> TensorDictBase:
+    """For ``loss=calql``: ``data`` (flat, time-ordered, as :func:`common_keys` leaves it) with ``mc_return``, the
+    discounted return-to-go of each step within its episode (:func:`~torchrl_mcnn.objectives.calql.mc_return`,
+    ``optim.gamma``), Cal-QL's floor. Both buffers then hold the key (they are concatenated). Other losses: as is.
+    An episode cut by the end of a collector batch is summed to its last collected step."""
+    if cfg["loss"] != "calql":
+        return data
+    from torchrl_mcnn.objectives.calql import mc_return
+
+    data["mc_return"] = mc_return(data["next", "reward"], data["next", "done"], float(cfg["optim"]["gamma"]))
+    return data
+
+
 def make_offline_buffer(cfg: Mapping[str, Any], ds) -> ReplayBuffer:
     """The offline transitions (observation, action, next observation, reward, done, terminated) in a buffer.
 
@@ -269,6 +282,7 @@ def make_offline_buffer(cfg: Mapping[str, Any], ds) -> ReplayBuffer:
         raise RuntimeError(f"The offline transitions of {ds.name!r} do not match the training pairs (reloaded data).")
     data = common_keys(td)
     data["next", "reward"] = data["next", "reward"] * float(cfg["optim"]["reward_scale"])
+    data = with_mc_return(data, cfg)
     rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))  # sampled with explicit sizes (its share of a batch)
     rb.extend(data)
     return rb
@@ -425,7 +439,8 @@ def _probabilistic_mcnn(mcnn: MCNNActor, cfg: Mapping[str, Any]):
 
 
 def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, Any] | None = None) -> Agent:
-    """The actor, critics, loss (torchrl's TD3BCLoss / IQLLoss / SACLoss / CQLLoss), optimizer and target updater.
+    """The actor, critics, loss (torchrl's TD3BCLoss / IQLLoss / SACLoss / CQLLoss, or
+    :class:`~torchrl_mcnn.objectives.calql.CalQLLoss`), optimizer and target updater.
 
     Every network has ``network.num_cells`` (actor) / ``critic.num_cells`` (critics) hidden units: the MCNN
     and MLP actors are the same 256-256 MLP, the MCNN one blended with its memories. ``selection``: the
@@ -477,10 +492,13 @@ def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, 
         loss = IQLLoss(actor, qvalue, value, temperature=float(optim_cfg["iql_temperature"]),
                        expectile=float(optim_cfg["iql_expectile"]), loss_function="l2")
         policy = actor
-    elif loss_name == "cql":  # conservative critics: Q pushed down off the data's actions (Kumar et al., 2020)
-        loss = CQLLoss(actor, qvalue, action_spec=action_spec, loss_function="l2",
-                       min_q_weight=float(optim_cfg.get("cql_weight", 1.0)),
-                       num_random=int(optim_cfg.get("cql_num_random", 10)))
+    elif loss_name in ("cql", "calql"):  # conservative critics: Q pushed down off the data's actions (Kumar et
+        # al., 2020); calql floors the penalty's policy Q-values at the data's return-to-go (Nakamoto et al., 2023)
+        from torchrl_mcnn.objectives.calql import CalQLLoss
+
+        loss = (CQLLoss if loss_name == "cql" else CalQLLoss)(
+            actor, qvalue, action_spec=action_spec, loss_function="l2",
+            min_q_weight=float(optim_cfg.get("cql_weight", 1.0)), num_random=int(optim_cfg.get("cql_num_random", 10)))
         policy = actor
     else:
         loss = SACLoss(actor, qvalue, action_spec=action_spec, loss_function="l2")
@@ -524,7 +542,8 @@ def grow_memories(agent: Agent, batch: TensorDictBase) -> dict[str, int]:
 
 _LOSS_TERMS = {"td3bc": ("loss_actor", "loss_qvalue"), "iql": ("loss_actor", "loss_qvalue", "loss_value"),
                "sac": ("loss_actor", "loss_qvalue", "loss_alpha"),
-               "cql": ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha")}
+               "cql": ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha"),
+               "calql": ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha")}
 
 
 def behaviour_cloning_loss(actor, batch: TensorDictBase, step: int, clone: str = "blend") -> torch.Tensor:
@@ -559,7 +578,7 @@ def update(agent: Agent, cfg: Mapping[str, Any], batch: TensorDictBase, step: in
     """One gradient step on ``batch`` (step ``step`` counts from 1 across both phases).
 
     TD3+BC updates the actor and the target networks every ``optim.policy_delay`` steps (TD3's delay);
-    IQL, SAC and CQL every step. The losses' terms touch disjoint parameters (torchrl detaches the critic in
+    IQL, SAC, CQL and Cal-QL every step. The losses' terms touch disjoint parameters (torchrl detaches the critic in
     the actor term), so one backward of their sum and one Adam step is the sum of separate updates.
     With ``objective="bc"`` (the offline phase's ``offline.objective``) the actor term is
     :func:`behaviour_cloning_loss` instead of the loss's actor term (and SAC's temperature is not trained),
@@ -799,7 +818,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                 try:
                     seed_batch(collector, cfg, counters["batches"])
                     for batch in collector:
-                        rb.extend(common_keys(_scaled(batch, cfg)))
+                        rb.extend(with_mc_return(common_keys(_scaled(batch, cfg)), cfg))
                         stats = episode_stats(batch)
                         if agent.episode_filter is not None:
                             stats.update(grow_memories(agent, batch))
