@@ -30,6 +30,7 @@ MODULES = [
     "torchrl_mcnn.objectives.bet",
     "torchrl_mcnn.modules.diffusion",
     "torchrl_mcnn.objectives.diffusion",
+    "torchrl_mcnn.objectives.calql",
     "torchrl_mcnn.tasks",
     "torchrl_mcnn.data.loading",
     "torchrl_mcnn.data.flatten",
