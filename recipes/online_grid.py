@@ -124,6 +124,7 @@ OPTIONAL_BUDGET: dict[str, tuple[str, str, float, str]] = {
     "td3bc_alpha": ("optim", "alpha", 2.5, "TD3+BC alpha"),
     "actor_warmup": ("online", "warmup", 0, "actor warm-up"),
     "iql_temperature": ("optim", "beta", 3.0, "IQL beta"),
+    "actor_lr": ("online", "alr", None, "online actor lr"),
 }
 
 
@@ -256,6 +257,8 @@ def main(argv=None) -> None:
                    help="recipe online.actor_warmup: online env steps whose updates train only the critics")
     p.add_argument("--iql-temperature", type=float, default=OPTIONAL_BUDGET["iql_temperature"][2],
                    help="IQL's beta (recipe optim.iql_temperature): 3 locomotion, 0.5 IQL's own Adroit/Kitchen config")
+    p.add_argument("--actor-lr", type=float, default=OPTIONAL_BUDGET["actor_lr"][2],
+                   help="the actor's learning rate online (online.actor_lr; default: optim.lr)")
     p.add_argument("--frames", type=int, default=10000)
     p.add_argument("--utd", type=float, default=0.25)
     p.add_argument("--eval-interval", type=int, default=2000)

@@ -131,6 +131,38 @@ def test_cql_critic_steps_push_q_down_off_the_data_and_leave_the_actor(datasets_
     assert plain > 0 and penalised > 2 * plain, (penalised, plain)
 
 
+def test_online_actor_lr_applies_to_the_actor_from_the_first_online_step(datasets_path, tmp_path):
+    """``online.actor_lr``: the offline phase trains everything at ``optim.lr``; online, the actor's group runs at
+    ``online.actor_lr`` and the critics' stays at ``optim.lr``. A bad value names the key."""
+    cfg = _cfg(tmp_path, actor="mlp", loss="td3bc", online={"actor_lr": 1e-5}, eval={"interval": 0},
+               logger={"backend": ""})
+    ds = utils.offline.make_dataset(cfg)
+    rb = utils.make_replay_buffer(cfg, utils.make_offline_buffer(cfg, ds))
+    env = utils.make_env(ds.task)
+    agent = utils.make_agent(cfg, ds, env.action_spec)
+    env.close()
+    actor_ids = {id(p) for p in agent.loss.actor_network_params.values(True, True) if p.requires_grad}
+    first, second = agent.optim.param_groups
+    assert actor_ids == {id(p) for p in first["params"]} and not actor_ids & {id(p) for p in second["params"]}
+    assert first["lr"] == second["lr"] == cfg["optim"]["lr"]
+    lrs = []
+    offline_update = utils.update
+
+    def spy(agent_, cfg_, batch, step, **kw):
+        lrs.append((kw.get("objective", "loss"), [g["lr"] for g in agent_.optim.param_groups]))
+        return offline_update(agent_, cfg_, batch, step, **kw)
+
+    utils.update = spy
+    try:
+        utils.fine_tune(cfg, ds, agent, rb, run_dir=None, eval_fn=lambda f, g: {"normalized_mean": 0.0})
+    finally:
+        utils.update = offline_update
+    assert {tuple(v) for o, v in lrs if o == "bc"} == {(3e-4, 3e-4)}
+    assert {tuple(v) for o, v in lrs if o == "loss"} == {(1e-5, 3e-4)}
+    with pytest.raises(ValueError, match="'online.actor_lr' must be a finite number > 0.0"):
+        utils.validate_config(_cfg(tmp_path, online={"actor_lr": 0.0}))
+
+
 def test_calql_buffers_hold_each_step_s_return_to_go(datasets_path, tmp_path):
     """``loss=calql``: the offline buffer holds ``mc_return``, each demo's discounted return-to-go (reward scale
     applied); the online batches get the same key, so the two halves concatenate (the end-to-end run above)."""

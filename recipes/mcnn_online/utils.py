@@ -170,6 +170,8 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     _check_number(cfg, "online.offline_fraction", low=0.0, high=1.0, example="online.offline_fraction=0.5")
     _check_number(cfg, "online.exploration_sigma", low=0.0, example="online.exploration_sigma=0.1")
     _check_number(cfg, "optim.lr", low=0.0, low_open=True, example="optim.lr=3e-4")
+    if cfg["online"].get("actor_lr") is not None:
+        _check_number(cfg, "online.actor_lr", low=0.0, low_open=True, example="online.actor_lr=3e-5")
     _check_number(cfg, "optim.gamma", low=0.0, high=1.0, example="optim.gamma=0.99")
     _check_number(cfg, "optim.tau", low=0.0, high=1.0, low_open=True, example="optim.tau=0.005")
     _check_number(cfg, "optim.reward_scale", low=0.0, low_open=True, example="optim.reward_scale=1")
@@ -510,7 +512,12 @@ def make_agent(cfg: Mapping[str, Any], ds, action_spec, selection: Mapping[str, 
     loss.make_value_estimator(gamma=float(optim_cfg["gamma"]))
     updater = SoftUpdate(loss, tau=float(optim_cfg["tau"]))
     params = [p for p in loss.parameters() if p.requires_grad]
-    optim = torch.optim.Adam(params, lr=float(optim_cfg["lr"]))
+    if cfg["online"].get("actor_lr") is None:
+        optim = torch.optim.Adam(params, lr=float(optim_cfg["lr"]))
+    else:  # two groups, the actor's first: its rate becomes online.actor_lr when the online phase starts
+        mine = {id(p) for p in loss.actor_network_params.values(True, True)}
+        optim = torch.optim.Adam([{"params": [p for p in params if id(p) in mine]},
+                                  {"params": [p for p in params if id(p) not in mine]}], lr=float(optim_cfg["lr"]))
     agent = Agent(actor=actor, policy=policy, loss=loss, optim=optim, target_updater=updater, bank=bank)
     if bank is not None:
         from torchrl_mcnn.memories.bank import EpisodeFilter
@@ -801,6 +808,8 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
                         if off_ckpt and counters["offline_steps"] % off_ckpt == 0:
                             save()
             phase = "online"
+            if cfg["online"].get("actor_lr") is not None:  # the actor's group (make_agent), from the first online step
+                agent.optim.param_groups[0]["lr"] = float(cfg["online"]["actor_lr"])
             if counters["frames"] == 0 and (eval_interval or frames_total == 0) and not any(
                 r["frames"] == 0 for r in history
             ):
