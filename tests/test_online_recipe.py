@@ -305,6 +305,8 @@ def test_resume_in_the_online_phase_matches_an_uninterrupted_run(datasets_path, 
         train.run(_cfg(tmp_path, "b", **over), stop_after_batches=1)
     mid = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
     assert mid["phase"] == "online" and mid["counters"]["frames"] == 200 and mid["online"]["size"] == 200
+    # the 200 online rows are saved, not the storage of online.capacity (1M) rows they are a view of (~440 MB)
+    assert (tmp_path / "b" / "checkpoint.pt").stat().st_size < 20e6
     resumed = train.run(_cfg(tmp_path, "b", **over))
     ckpt_b = utils.read_checkpoint(tmp_path / "b" / "checkpoint.pt")
     assert ckpt_b["counters"] == ckpt_a["counters"] == {"offline_steps": 50, "grad_steps": 125, "frames": 600,

@@ -663,10 +663,13 @@ _CHECKPOINT_KEYS = ("format", "phase", "counters", "loss", "optim", "rng", "hist
 
 
 def _online_state(rb: OfflineToOnlineReplayBuffer) -> dict[str, Any]:
-    """The online buffer's transitions in storage order and its write cursor (tensors and ints only)."""
+    """The online buffer's transitions in storage order and its write cursor (tensors and ints only).
+
+    The rows are copied out of the storage: a slice is a view, and ``torch.save`` writes a view's whole storage
+    (``online.capacity`` rows: 440 MB at the default 1M on door for 4000 collected steps)."""
     online = rb.online_buffer
     n = len(online)
-    data = online.storage[:n].to_dict() if n else None
+    data = online.storage[:n].clone().to_dict() if n else None
     return {"size": n, "cursor": int(getattr(online._writer, "_cursor", n)), "data": data}
 
 
