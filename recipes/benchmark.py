@@ -1583,7 +1583,7 @@ def _online_section(cache: Path) -> list[str]:
             return float(np.mean(vals)) if vals else math.nan
 
         parts = []
-        for loss in ("td3bc", "iql"):
+        for loss in ("td3bc", "iql", "cql", "calql"):
             m, p = f"mcnn_{loss}", f"mlp_{loss}"
             if rows.get(m) and rows.get(p):
                 mf, pf = mean(m, "final"), mean(p, "final")
@@ -1594,6 +1594,8 @@ def _online_section(cache: Path) -> list[str]:
                 if n.startswith("mcnn") and all(math.isfinite(x["dip"] - x["offline"]) for x in r)]
         if dips:
             parts.append(f"dip minus offline score (seed mean): {', '.join(dips)}")
+        if not parts:
+            parts.append("no MCNN row at this budget (no target to check)")
         frames = b["frames"]
         extra = "".join(f", {label} {b[key]:g}" for key, (_, _, _, label) in online_grid.OPTIONAL_BUDGET.items()
                         if key in b)  # the optional budget keys, so that no two budgets read the same
