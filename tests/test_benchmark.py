@@ -293,7 +293,7 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
     args = argparse.Namespace(task="door-expert", num_episodes=5, num_steps=None, seed=0, offline_steps=2000,
                               offline_objective="bc", network_input_norm="none", frames=10000, utd=0.25,
                               eval_interval=2000, eval_episodes=10, run_root="runs", td3bc_alpha=2.5,
-                              actor_warmup=0, iql_temperature=3.0)
+                              actor_warmup=0, iql_temperature=3.0, actor_lr=None)
     default = online_grid.budget(args)
     assert "td3bc_alpha" not in default and "actor_warmup" not in default  # earlier rows keep their keys
     cfg = online_grid.row_config("mlp_td3bc", args)
@@ -318,6 +318,12 @@ def test_online_grid_budget_carries_a_non_default_td3bc_alpha_only():
     held = online_grid.row_config("mcnn_interp_holdout_td3bc", args)
     assert held["offline"]["clone"] == "network" and held["memory"]["select"] == "holdout"
     assert held["offline"]["objective"] == "bc" and held["offline"]["steps"] == 2000
+    args.td3bc_alpha = 2.5
+    assert "actor_lr" not in default and online_grid.row_config("mlp_td3bc", args)["online"]["actor_lr"] is None
+    args.actor_lr = 3e-7
+    assert online_grid.budget(args) == {**default, "actor_lr": 3e-7}
+    cfg = online_grid.row_config("mlp_td3bc", args)
+    assert cfg["online"]["actor_lr"] == 3e-7 and cfg["run_dir"].endswith("-alr3e-07/mlp_td3bc-seed0")
 
 
 def test_backbones_report_has_one_section_per_normalization(tmp_path):
