@@ -163,6 +163,16 @@ def test_online_actor_lr_applies_to_the_actor_from_the_first_online_step(dataset
         utils.validate_config(_cfg(tmp_path, online={"actor_lr": 0.0}))
 
 
+@pytest.mark.parametrize(("key", "value", "match"), [
+    ("cql_weight", -1.0, "'optim.cql_weight' must be a finite number >= 0.0"),
+    ("cql_num_random", 0, "'optim.cql_num_random' must be an integer >= 1, got 0"),
+    ("cql_num_random", 2.5, "'optim.cql_num_random' must be an integer >= 1, got 2.5"),
+])
+def test_bad_cql_settings_name_the_key(tmp_path, key, value, match):
+    with pytest.raises(ValueError, match=match):
+        utils.validate_config(_cfg(tmp_path, actor="mlp_tanh", loss="calql", optim={key: value}))
+
+
 def test_calql_buffers_hold_each_step_s_return_to_go(datasets_path, tmp_path):
     """``loss=calql``: the offline buffer holds ``mc_return``, each demo's discounted return-to-go (reward scale
     applied); the online batches get the same key, so the two halves concatenate (the end-to-end run above)."""

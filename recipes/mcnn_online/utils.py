@@ -172,6 +172,11 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
     _check_number(cfg, "optim.lr", low=0.0, low_open=True, example="optim.lr=3e-4")
     if cfg["online"].get("actor_lr") is not None:
         _check_number(cfg, "online.actor_lr", low=0.0, low_open=True, example="online.actor_lr=3e-5")
+    if cfg["loss"] in ("cql", "calql"):
+        _check_number(cfg, "optim.cql_weight", low=0.0, example="optim.cql_weight=1")
+        n = cfg["optim"].get("cql_num_random")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise _bad("optim.cql_num_random", n, "an integer >= 1", "optim.cql_num_random=10")
     _check_number(cfg, "optim.gamma", low=0.0, high=1.0, example="optim.gamma=0.99")
     _check_number(cfg, "optim.tau", low=0.0, high=1.0, low_open=True, example="optim.tau=0.005")
     _check_number(cfg, "optim.reward_scale", low=0.0, low_open=True, example="optim.reward_scale=1")
