@@ -854,11 +854,11 @@ def read_checkpoint(path: Path, *, keys: tuple[str, ...] = _CHECKPOINT_KEYS, fmt
 
 
 def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
-                    config: Mapping[str, Any] | None = None, with_pending: bool = False):
-    """Restores what :func:`save_checkpoint` wrote; returns ``(step, history)``.
+                    config: Mapping[str, Any] | None = None) -> tuple[int, list[dict], bool]:
+    """Restores what :func:`save_checkpoint` wrote; returns ``(step, history, eval_pending)``.
 
-    With ``with_pending``, ``(step, history, eval_pending)``: whether the evaluation at ``step`` was interrupted
-    (checkpoints written before the mark read ``False``).
+    ``eval_pending``: the evaluation at ``step`` was interrupted (checkpoints written before the mark read
+    ``False``).
 
     Raises:
         RuntimeError: see :func:`read_checkpoint`; or the weights do not fit ``policy``/``loss``/``optim``.
@@ -888,9 +888,7 @@ def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
             f"memory setting?): {first}. Pass checkpoint.resume=false or a new run_dir=..."
         ) from err
     GlobalRNGState().load_state_dict(state["rng"])
-    if with_pending:
-        return int(state["step"]), list(state["history"]), bool(state.get("eval_pending", False))
-    return int(state["step"]), list(state["history"])
+    return int(state["step"]), list(state["history"]), bool(state.get("eval_pending", False))
 
 
 # ----------------------------------------------------------------------------- training
@@ -935,7 +933,7 @@ def train_policy(
     start, history, eval_pending = 0, [], False
     if resume and ckpt is not None and ckpt.exists():
         start, history, eval_pending = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim, lr=lr,
-                                                       config=config, with_pending=True)
+                                                       config=config)
         logger.info("resumed from %s at step %d%s", ckpt, start,
                     " (its evaluation was interrupted: it runs first)" if eval_pending else "")
     step = start

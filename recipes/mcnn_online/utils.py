@@ -716,12 +716,11 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return offline.read_checkpoint(path, keys=_CHECKPOINT_KEYS, fmt=CHECKPOINT_FORMAT, what="the online recipe")
 
 
-def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer,
-                    with_pending: bool = False) -> tuple:
-    """Restores what :func:`save_checkpoint` wrote; returns ``(phase, counters, history)``.
+def load_checkpoint(path: Path, *, agent: Agent,
+                    rb: OfflineToOnlineReplayBuffer) -> tuple[str, dict, list, bool]:
+    """Restores what :func:`save_checkpoint` wrote; returns ``(phase, counters, history, eval_pending)``.
 
-    With ``with_pending``, also whether the evaluation at ``counters["frames"]`` was interrupted (older
-    checkpoints read ``False``)."""
+    ``eval_pending``: the evaluation at ``counters["frames"]`` was interrupted (older checkpoints read ``False``)."""
     state = read_checkpoint(path)
     try:
         agent.loss.load_state_dict(state["loss"])
@@ -732,9 +731,7 @@ def load_checkpoint(path: Path, *, agent: Agent, rb: OfflineToOnlineReplayBuffer
                            f"checkpoint.resume=false or a new run_dir=...") from err
     _load_online_state(rb, state["online"])
     GlobalRNGState().load_state_dict(state["rng"])
-    if with_pending:
-        return state["phase"], dict(state["counters"]), list(state["history"]), bool(state.get("eval_pending", False))
-    return state["phase"], dict(state["counters"]), list(state["history"])
+    return state["phase"], dict(state["counters"]), list(state["history"]), bool(state.get("eval_pending", False))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -763,7 +760,7 @@ def fine_tune(cfg: Mapping[str, Any], ds, agent: Agent, rb: OfflineToOnlineRepla
     phase, history = "offline", []  # the phase is saved for the reader; resuming decides from the counters
     eval_pending = False
     if cfg["checkpoint"]["resume"] and ckpt is not None and ckpt.exists():
-        phase, counters, history, eval_pending = load_checkpoint(ckpt, agent=agent, rb=rb, with_pending=True)
+        phase, counters, history, eval_pending = load_checkpoint(ckpt, agent=agent, rb=rb)
         logger.info("resumed from %s: phase %s, %s%s", ckpt, phase, counters,
                     " (its evaluation was interrupted: it runs first)" if eval_pending else "")
     if agent.schedule is not None:  # lambda follows the online batches (the blend's buffer is also in the weights)
