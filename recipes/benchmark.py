@@ -778,20 +778,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")
-    if bb:  # one section per network input normalization (the recipe default first); 1-NN trains nothing: in each
-        default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
-        # rows that read no normalization (1-NN, TorchRL's DiffusionActor) join every section that has their cell
-        shared = ("nn1", *RAW_INPUT_METHODS)
-        norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] not in shared},
-                       key=lambda n: (n != default_norm, n))
-        for norm in norms or ["isotropic"]:
-            trained = [r for r in bb if r["method"] not in shared and r.get("input_norm", "isotropic") == norm]
-            cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
-            section = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here]
-            section += trained
-            lines += _backbones_section(section, main, title_suffix="" if norm == default_norm else
-                                        f" (network input {norm}, not the recipe's default)",
-                                        mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm])
+    if bb:
+        lines += _backbone_sections(bb, main, norm_rows)
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
@@ -1201,6 +1189,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bet-lr", type=float, default=None, help="backbones grid: BeT lr (else the group's 5.5e-5)")
     p.add_argument("--bet-batch", type=int, default=None,
                    help="backbones grid: BeT windows per batch (else optim.batch_size, 256; each window trains all its tokens)")
+    p.add_argument("--bet-sampling", choices=["sample", "argmax"], default="sample",
+                   help="backbones grid: BeT's bin at evaluation (official: a multinomial sample; argmax: the most likely)")
     p.add_argument("--snapshots", type=int, default=4, help="backbones grid: validation snapshots per run")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--report-only", action="store_true")
@@ -1304,6 +1294,16 @@ class _Serial:
 BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
                          "bet_interp", "torchrl_diffusion")
 RAW_INPUT_METHODS = ("torchrl_diffusion",)  # as shipped: no input normalization, so not keyed or reported by one
+BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")
+
+
+def bet_sampling(row: dict) -> str | None:
+    """How a BeT row chose its bin at evaluation (``"sample"``, the official draw, or ``"argmax"``); else ``None``."""
+    if row["method"] not in BET_GRID_METHODS:
+        return None
+    return (row.get("overrides") or {}).get("backbone.sampling", "sample")
+
+
 SMALL_BET_TRUNK = {"backbone.n_layer": 4, "backbone.n_head": 4, "backbone.n_embd": 72}  # Chi et al.'s BeT baseline
 
 
@@ -1338,6 +1338,8 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                     if args.bet_batch < 1:
                         raise ValueError(f"--bet-batch must be >= 1, got {args.bet_batch}.")
                     over["optim.batch_size"] = args.bet_batch
+                if args.bet_sampling != "sample":  # the official draw stays out of the key (rows cached before it)
+                    over["backbone.sampling"] = args.bet_sampling
             else:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
@@ -1615,21 +1617,52 @@ def _online_section(cache: Path) -> list[str]:
     return lines
 
 
+def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> list[str]:
+    """The backbone tables: one per network input normalization (the recipe default first), and within it one
+    for BeT rows evaluated with argmax bins, apart from the official multinomial draw. 1-NN trains nothing: it
+    joins every table that has its cell; TorchRL's DiffusionActor reads no normalization: every sampled table."""
+    lines: list[str] = []
+    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
+    # rows that read no normalization (1-NN, TorchRL's DiffusionActor) join every section that has their cell
+    shared = ("nn1", *RAW_INPUT_METHODS)
+    norms = sorted({r.get("input_norm", "isotropic") for r in bb if r["method"] not in shared},
+                   key=lambda n: (n != default_norm, n))
+    for norm in norms or ["isotropic"]:
+        at_norm = [r for r in bb if r["method"] not in shared and r.get("input_norm", "isotropic") == norm]
+        suffix = "" if norm == default_norm else f" (network input {norm}, not the recipe's default)"
+        # BeT rows evaluated with argmax bins get their own table: the official evaluation samples the bin
+        for argmax in (False, True):
+            trained = [r for r in at_norm if (bet_sampling(r) == "argmax") == argmax]
+            if not trained:
+                continue
+            cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
+            section = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here
+                       and (not argmax or r["method"] == "nn1")]
+            section += trained
+            lines += _backbones_section(
+                section, main, mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm],
+                title_suffix=suffix + (" (BeT's bin by argmax, not the official multinomial draw)" if argmax else ""),
+                methods=BET_GRID_METHODS if argmax else BACKBONE_GRID_METHODS)
+    return lines
+
+
 def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
-                       mlp_rows: list[dict] | None = None) -> list[str]:
+                       mlp_rows: list[dict] | None = None,
+                       methods: tuple[str, ...] = BACKBONE_GRID_METHODS) -> list[str]:
     """Diffusion and BeT backbones (issue 10): last and best-on-validation scores, targets, beside the MLP rows.
 
     ``mlp_rows``: MLP-BC's last-step rows at this section's input normalization (norms and select grids), shown
-    beside the main grid's rows (which z-score the input).
+    beside the main grid's rows (which z-score the input). ``methods``: the backbone methods this table holds
+    (the others are neither listed as missing nor checked against a target).
     """
     cells, by = _group(bb)
     _, main_by = _group(main)
     planned = [json.dumps(c, sort_keys=True) for c in _backbone_cells()]
-    have = {(c, m): len(by.get((c, m), [])) for c in planned for m in BACKBONE_GRID_METHODS}
-    not_run = [" ".join(_cell_name(json.loads(c))) for c in planned if not any(have[(c, m)] for m in BACKBONE_GRID_METHODS)]
+    have = {(c, m): len(by.get((c, m), [])) for c in planned for m in methods}
+    not_run = [" ".join(_cell_name(json.loads(c))) for c in planned if not any(have[(c, m)] for m in methods)]
     missing = [f"{' '.join(_cell_name(json.loads(c)))}: " + ", ".join(
-        f"{m} ({have[(c, m)]}/3 seeds)" for m in BACKBONE_GRID_METHODS if have[(c, m)] < 3) for c in planned
-        if any(have[(c, m)] < 3 for m in BACKBONE_GRID_METHODS) and " ".join(_cell_name(json.loads(c))) not in not_run]
+        f"{m} ({have[(c, m)]}/3 seeds)" for m in methods if have[(c, m)] < 3) for c in planned
+        if any(have[(c, m)] < 3 for m in methods) and " ".join(_cell_name(json.loads(c))) not in not_run]
     if not_run:
         missing.append(f"not run at all: {', '.join(not_run)}")
     steps = {}
@@ -1673,7 +1706,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
     for c in cells:
         task, size = _cell_name(json.loads(c))
         n_eval = min(r["episodes"] for r in bb if json.dumps(r["cell"], sort_keys=True) == c)
-        for m in ("nn1", *BACKBONE_GRID_METHODS):
+        for m in ("nn1", *methods):
             rs = sorted(by.get((c, m), []), key=lambda r: r["seed"])
             if not rs:
                 continue
@@ -1713,6 +1746,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
     for c in cells:
         cname = " ".join(_cell_name(json.loads(c)))
         for a, bname in (("mcnn_diffusion", "diffusion_bc"), ("mcnn_bet", "bet")):
+            if a not in methods:
+                continue
             if (c, a) not in stats or (c, bname) not in stats:
                 lines.append(f"- {cname}: {BB_LABEL[a]} >= {BB_LABEL[bname]}: not measured (rows missing).")
                 continue
@@ -1731,6 +1766,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                              + (" (both score below 5: neither policy has learned the task at this budget, so this "
                                 "says nothing about the memories)." if low else "."))
         for v, parents in (("diffusion_interp", ("nn1", "diffusion_bc", "diffusion_bc_x0")), ("bet_interp", ("nn1", "bet"))):
+            if v not in methods:
+                continue
             have_p = [p for p in parents if (c, p) in stats]
             if (c, v) not in stats or not have_p:
                 lines.append(f"- {cname}: {BB_LABEL[v]} >= max({', '.join(BB_LABEL[p] for p in parents)}): not measured.")

@@ -499,3 +499,44 @@ def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
     assert "faiss tuned on its first 1000 lookups (nprobe 16)" in text and "**2.0x**" in text
     assert "`variant_1m_loo.json`), `auto` (faiss tuned leave-one-out): 328 s against 756 s exact (2.3x)" in text
     assert "compare the two searches within one run" in text
+
+
+def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table():
+    """``--bet-sampling argmax``: a new key (the official draw's rows stay cached under theirs), the recipe setting,
+    and in the report a table of their own, never pooled with the sampled BeT rows of the same cell."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "bet", "mcnn_bet",
+            "diffusion_bc", "--seeds", "0", "--bet-trunk", "small"]
+    plain = {j["method"]: j for j in benchmark._jobs(parse(cell))}
+    arg = {j["method"]: j for j in benchmark._jobs(parse([*cell, "--bet-sampling", "argmax"]))}
+    assert "backbone.sampling" not in plain["bet"]["overrides"] and plain["diffusion_bc"]["key"] == arg["diffusion_bc"]["key"]
+    assert arg["bet"]["overrides"]["backbone.sampling"] == "argmax" and arg["bet"]["key"] != plain["bet"]["key"]
+    assert benchmark._backbone_cfg(arg["mcnn_bet"])["backbone"]["sampling"] == "argmax"
+    assert benchmark._backbone_cfg(plain["bet"])["backbone"]["sampling"] == "sample"
+    assert "backbone.sampling" not in arg["diffusion_bc"]["overrides"]
+
+    rows = [json.loads(line) for line in (ROOT / "benchmarks" / "results" / "backbones_none_door10_rest.jsonl")
+            .read_text().splitlines()]
+    sampled = [r for r in rows if r["method"] in ("bet", "mcnn_bet")]
+    nn1 = [r for p in sorted((ROOT / "benchmarks" / "results").glob("backbones*.jsonl"))
+           for r in map(json.loads, p.read_text().splitlines()) if r["method"] == "nn1" and r["cell"] == sampled[0]["cell"]]
+    assert nn1
+    argmax = [{**r, "overrides": {**r["overrides"], "backbone.sampling": "argmax"}, "key": r["key"] + "-argmax",
+               "normalized_per_episode": [x + 50.0 for x in r["normalized_per_episode"]],
+               "normalized_mean": r["normalized_mean"] + 50.0}
+              for r in sampled]
+    lines = benchmark._backbone_sections(sampled + argmax + nn1, [], {})
+    text = "\n".join(lines)
+    heads = [line for line in lines if line.startswith("## Backbones")]
+    assert heads == ["## Backbones (diffusion and behaviour transformers)",
+                     "## Backbones (diffusion and behaviour transformers) (BeT's bin by argmax, not the official "
+                     "multinomial draw)"]
+    first, second = text.split(heads[1])
+    mean = lambda rs, m: benchmark._fmt(benchmark._stats([r for r in rs if r["method"] == m])["mean"])  # noqa: E731
+    bet_row = lambda part: next(line for line in part.splitlines() if line.startswith("| door-expert | 10 demos | BeT ("))  # noqa: E731
+    assert f"| {mean(sampled, 'bet')} ±" in bet_row(first) and f"| {mean(argmax, 'bet')} ±" in bet_row(second)
+    # the argmax table holds BeT rows, 1-NN and the MLP rows only, and checks only the BeT targets
+    labels = {line.split(" | ")[2] for line in second.splitlines() if line.startswith("| door-expert")}
+    assert {"1-NN", "BeT (4x4x72)", "MCNN+BeT (4x4x72)"} <= labels and not [x for x in labels if "Diffusion" in x]
+    targets = second.split("### Targets", 1)[1]
+    assert "MCNN+BeT - BeT" in targets and "Diffusion" not in targets, targets

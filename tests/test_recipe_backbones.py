@@ -197,3 +197,34 @@ def test_bet_and_bet_interp_train_the_same_network(datasets_path, tmp_path):
     assert weights[0].keys() == weights[1].keys()
     for k in weights[0]:
         assert torch.equal(weights[0][k], weights[1][k]), k
+
+
+def test_bet_sampling_setting_reaches_the_actor_and_bad_values_name_the_key(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, "bet")
+    assert cfg["backbone"]["sampling"] == "sample"  # the official multinomial draw is the default
+    ds = utils.make_dataset(cfg)
+    obs = ds.obs[:3 * 4].reshape(4, 3, -1)
+    from tensordict import TensorDict
+
+    actions = {}
+    for mode in ("sample", "argmax"):
+        for seed in (0, 1):
+            c = {**cfg, "backbone": {**cfg["backbone"], "sampling": mode}}
+            utils.validate_config(c)
+            torch.manual_seed(0)
+            policy, _, _ = utils.make_policy("bet", ds, c, seed=0)
+            assert policy.sampler.sampling == mode
+            policy.eval().set_seed(seed)
+            td = TensorDict({policy.network.window_key: obs}, [4])
+            actions[(mode, seed)] = policy(td)["action"]
+            logits, offsets = policy.network.tokens(td)
+            if mode == "argmax":  # the most likely bin's centre plus its offset, whatever the sampler's seed
+                k = logits[:, -1].argmax(-1)
+                action = policy.sampler.centers[k] + offsets[:, -1][torch.arange(4), k]
+                expected = policy.sampler._bounded(policy.sampler.action_scaler.unnormalize(action))
+                torch.testing.assert_close(actions[(mode, seed)], expected)
+    torch.testing.assert_close(actions[("argmax", 0)], actions[("argmax", 1)])
+    assert not torch.equal(actions[("sample", 0)], actions[("sample", 1)])
+    bad = {**cfg, "backbone": {**cfg["backbone"], "sampling": "greedy"}}
+    with pytest.raises(ValueError, match="'backbone.sampling' is 'greedy'; use 'sample'.*or 'argmax'"):
+        utils.validate_config(bad)

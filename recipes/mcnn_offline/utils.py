@@ -64,7 +64,7 @@ BACKBONE_KEYS: dict[str, tuple[str, ...]] = {
     "diffusion": ("num_steps", "beta_schedule", "lamda", "lipschitz", "eval_mode", "t_dim", "hidden", "depth",
                   "torchrl_num_steps"),
     "bet": ("window", "num_bins", "n_layer", "n_head", "n_embd", "dropout", "gamma", "offset_weight", "lamda",
-            "lipschitz", "weight_decay", "kmeans_iters"),
+            "lipschitz", "weight_decay", "kmeans_iters", "sampling"),
 }
 
 
@@ -234,6 +234,9 @@ def _validate_backbone(cfg: Mapping[str, Any], method: str) -> None:
         if key in backbone and (isinstance(value, bool) or not isinstance(value, (int, float))
                                 or not math.isfinite(value) or value < 0):
             raise ValueError(f"Config key 'backbone.{key}' must be a finite number >= 0, got {value!r}.")
+    if name == "bet" and backbone.get("sampling", "sample") not in ("sample", "argmax"):
+        raise ValueError(f"Config key 'backbone.sampling' is {backbone.get('sampling')!r}; use 'sample' (the official "
+                         "multinomial draw of the bin) or 'argmax' (the most likely bin).")
     if name == "bet" and int(backbone.get("n_embd", 120)) % int(backbone.get("n_head", 6)):
         raise ValueError(f"Config keys 'backbone.n_embd' ({backbone.get('n_embd')}) and 'backbone.n_head' "
                          f"({backbone.get('n_head')}): the embedding must be a multiple of the number of heads.")
@@ -1402,7 +1405,7 @@ def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed:
     from torchrl_mcnn.objectives.bet import BeTLoss, MCNNBeTLoss
 
     kw = dict(action_spec=spec, num_bins=int(bb.get("num_bins", 64)), input_norm=norm, seed=seed,
-              kmeans_iters=int(bb.get("kmeans_iters", 50)), **_bet_trunk(bb))
+              kmeans_iters=int(bb.get("kmeans_iters", 50)), sampling=bb.get("sampling", "sample"), **_bet_trunk(bb))
     lkw = dict(gamma=float(bb.get("gamma", 2.0)), offset_weight=float(bb.get("offset_weight", 1000.0)))
     if method in ("bet", "bet_interp"):  # bet_interp: BeT trained as a full policy; memories join after selection
         actor = BeTActor.from_data(obs, act, **kw)

@@ -16,5 +16,6 @@ backbone:
   lipschitz: 1.0
   weight_decay: 2.0e-4      # AdamW
   kmeans_iters: 50
+  sampling: sample          # the bin at evaluation: sample (official multinomial draw) | argmax (the most likely bin)
 optim:
   lr: 5.5e-5
