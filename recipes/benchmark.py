@@ -1191,6 +1191,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backbones grid: BeT windows per batch (else optim.batch_size, 256; each window trains all its tokens)")
     p.add_argument("--bet-sampling", choices=["sample", "argmax"], default="sample",
                    help="backbones grid: BeT's bin at evaluation (official: a multinomial sample; argmax: the most likely)")
+    p.add_argument("--bet-bins", type=int, default=None,
+                   help="backbones grid: BeT's number of k-means action bins K (else the official 64)")
     p.add_argument("--snapshots", type=int, default=4, help="backbones grid: validation snapshots per run")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--report-only", action="store_true")
@@ -1297,11 +1299,23 @@ RAW_INPUT_METHODS = ("torchrl_diffusion",)  # as shipped: no input normalization
 BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")
 
 
-def bet_sampling(row: dict) -> str | None:
-    """How a BeT row chose its bin at evaluation (``"sample"``, the official draw, or ``"argmax"``); else ``None``."""
+def bet_variant(row: dict) -> tuple[str, int] | None:
+    """A BeT row's bin settings ``(sampling, K)``: ``("sample", 64)`` is the official evaluation and number of
+    k-means bins; ``None`` for the other methods."""
     if row["method"] not in BET_GRID_METHODS:
         return None
-    return (row.get("overrides") or {}).get("backbone.sampling", "sample")
+    o = row.get("overrides") or {}
+    return o.get("backbone.sampling", "sample"), int(o.get("backbone.num_bins", 64))
+
+
+OFFICIAL_BET_BINS = ("sample", 64)
+
+
+def _bet_variant_title(variant: tuple[str, int]) -> str:
+    sampling, k = variant
+    parts = (["the bin by argmax, not the official multinomial draw"] if sampling == "argmax" else []) + (
+        [f"K = {k} bins, not the official 64"] if k != 64 else [])
+    return f" (BeT: {'; '.join(parts)})"
 
 
 SMALL_BET_TRUNK = {"backbone.n_layer": 4, "backbone.n_head": 4, "backbone.n_embd": 72}  # Chi et al.'s BeT baseline
@@ -1340,6 +1354,11 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                     over["optim.batch_size"] = args.bet_batch
                 if args.bet_sampling != "sample":  # the official draw stays out of the key (rows cached before it)
                     over["backbone.sampling"] = args.bet_sampling
+                if args.bet_bins is not None:
+                    if args.bet_bins < 1:
+                        raise ValueError(f"--bet-bins must be >= 1, got {args.bet_bins}.")
+                    if args.bet_bins != 64:  # the official K stays out of the key
+                        over["backbone.num_bins"] = args.bet_bins
             else:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
@@ -1630,19 +1649,22 @@ def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> lis
     for norm in norms or ["isotropic"]:
         at_norm = [r for r in bb if r["method"] not in shared and r.get("input_norm", "isotropic") == norm]
         suffix = "" if norm == default_norm else f" (network input {norm}, not the recipe's default)"
-        # BeT rows evaluated with argmax bins get their own table: the official evaluation samples the bin
-        for argmax in (False, True):
-            trained = [r for r in at_norm if (bet_sampling(r) == "argmax") == argmax]
+        # BeT rows with other bin settings (argmax, another K) get a table each: never pooled with the official ones
+        variants = sorted({v for r in at_norm if (v := bet_variant(r)) not in (None, OFFICIAL_BET_BINS)})
+        for variant in (None, *variants):
+            official = variant is None
+            trained = [r for r in at_norm if (bet_variant(r) in (None, OFFICIAL_BET_BINS) if official
+                                               else bet_variant(r) == variant)]
             if not trained:
                 continue
             cells_here = {json.dumps(r["cell"], sort_keys=True) for r in trained}
             section = [r for r in bb if r["method"] in shared and json.dumps(r["cell"], sort_keys=True) in cells_here
-                       and (not argmax or r["method"] == "nn1")]
+                       and (official or r["method"] == "nn1")]
             section += trained
             lines += _backbones_section(
                 section, main, mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm],
-                title_suffix=suffix + (" (BeT's bin by argmax, not the official multinomial draw)" if argmax else ""),
-                methods=BET_GRID_METHODS if argmax else BACKBONE_GRID_METHODS)
+                title_suffix=suffix + ("" if official else _bet_variant_title(variant)),
+                methods=BACKBONE_GRID_METHODS if official else BET_GRID_METHODS)
     return lines
 
 

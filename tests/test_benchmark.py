@@ -501,6 +501,25 @@ def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
     assert "compare the two searches within one run" in text
 
 
+def test_bet_bins_flag_reaches_the_key_and_another_k_gets_its_own_table():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "bet", "--seeds", "0"]
+    official, k64, k8 = (benchmark._jobs(parse([*cell, *extra]))[0] for extra in ([], ["--bet-bins", "64"],
+                                                                                  ["--bet-bins", "8"]))
+    assert official["key"] == k64["key"] and k8["overrides"]["backbone.num_bins"] == 8 and k8["key"] != official["key"]
+    assert benchmark._backbone_cfg(k8)["backbone"]["num_bins"] == 8
+    with pytest.raises(ValueError, match="--bet-bins must be >= 1"):
+        benchmark._jobs(parse([*cell, "--bet-bins", "0"]))
+    rows = [json.loads(line) for line in (ROOT / "benchmarks" / "results" / "backbones_none_door10_rest.jsonl")
+            .read_text().splitlines() if '"method": "bet"' in line]
+    both = rows + [{**r, "overrides": {**r["overrides"], "backbone.num_bins": 8, "backbone.sampling": "argmax"}}
+                   for r in rows]
+    heads = [line for line in benchmark._backbone_sections(both, [], {}) if line.startswith("## Backbones")]
+    assert heads[1].endswith("(BeT: the bin by argmax, not the official multinomial draw; K = 8 bins, not the "
+                             "official 64)") and len(heads) == 2
+    assert benchmark.bet_variant(rows[0]) == ("sample", 64) and benchmark.bet_variant({"method": "nn1"}) is None
+
+
 def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table():
     """``--bet-sampling argmax``: a new key (the official draw's rows stay cached under theirs), the recipe setting,
     and in the report a table of their own, never pooled with the sampled BeT rows of the same cell."""
@@ -529,7 +548,7 @@ def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table()
     text = "\n".join(lines)
     heads = [line for line in lines if line.startswith("## Backbones")]
     assert heads == ["## Backbones (diffusion and behaviour transformers)",
-                     "## Backbones (diffusion and behaviour transformers) (BeT's bin by argmax, not the official "
+                     "## Backbones (diffusion and behaviour transformers) (BeT: the bin by argmax, not the official "
                      "multinomial draw)"]
     first, second = text.split(heads[1])
     mean = lambda rs, m: benchmark._fmt(benchmark._stats([r for r in rs if r["method"] == m])["mean"])  # noqa: E731
