@@ -559,3 +559,19 @@ def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table()
     assert {"1-NN", "BeT (4x4x72)", "MCNN+BeT (4x4x72)"} <= labels and not [x for x in labels if "Diffusion" in x]
     targets = second.split("### Targets", 1)[1]
     assert "MCNN+BeT - BeT" in targets and "Diffusion" not in targets, targets
+
+
+def test_bet_bins_scores_both_bin_choices_on_the_validation_seeds(datasets_path, tmp_path):
+    """benchmarks/bet_bins.py: a row per scored step, each with both bin choices on the validation seeds; with one
+    bin there is nothing to classify (loss_bin 0) and the draw and the argmax are the same action."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bet_bins
+
+    out = tmp_path / "bins.json"
+    rec = bet_bins.main(["--task", "door-human", "--demos", "3", "--steps", "4", "--every", "2", "--window", "2",
+                         "--bins", "1", "--batch", "16", "--val-episodes", "1", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(rec))
+    assert [r["step"] for r in rec["rows"]] == [2, 4] and rec["val_seeds"] == f"{benchmark.VAL_SEED}..{benchmark.VAL_SEED}"
+    for row in rec["rows"]:
+        assert row["loss_bin"] == 0.0 and row["loss_offset"] > 0 and row["sample"] == row["argmax"]
+        assert math.isfinite(row["sample"])
