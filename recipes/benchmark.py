@@ -780,6 +780,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             lines.append("")
     if bb:
         lines += _backbone_sections(bb, main, norm_rows)
+    lines += _rerun_section(main, bb)
     lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
@@ -1634,6 +1635,44 @@ def _online_section(cache: Path) -> list[str]:
               f"Tasks run: {len(tasks)} of 3 ({', '.join(f'{t} (seeds {sorted(s)})' for t, s in sorted(tasks.items()))}); "
               "every budget is far below the issue's 100k online steps (see online.md).", ""]
     return lines
+
+
+RERUNS_CACHE = ROOT / "benchmarks" / "results" / "reruns.jsonl"
+
+
+def _rerun_section(main: list[dict], bb: list[dict], reruns: list[dict] | None = None) -> list[str]:
+    """1-NN trains nothing and draws no random number: its main-grid row and a later row of the same cell (the
+    backbones grid's, or a rerun in ``benchmarks/results/reruns.jsonl``) differ only in where and when they ran.
+    Their per-episode gap measures how far a rerun on another machine moves a score with nothing else changed."""
+    if reruns is None:
+        reruns = ([json.loads(line) for line in RERUNS_CACHE.read_text().splitlines() if line.strip()]
+                  if RERUNS_CACHE.exists() else [])
+    later = [("backbones grid", r) for r in bb if r["method"] == "nn1"]
+    later += [(f"rerun {r.get('rerun_date', '')}".strip(), r) for r in reruns if r["method"] == "nn1"]
+    pairs = []
+    for source, b in later:
+        for m in (r for r in main if r["method"] == "nn1" and r["cell"] == b["cell"]):
+            n = min(len(b["normalized_per_episode"] or []), len(m["normalized_per_episode"] or []))
+            if n:
+                x = np.asarray(m["normalized_per_episode"][:n], dtype=float)
+                y = np.asarray(b["normalized_per_episode"][:n], dtype=float)
+                pairs.append((" ".join(_cell_name(b["cell"])), source, n, x, y))
+    if not pairs:
+        return []
+    lines = ["## The same 1-NN row run twice (reruns in later sessions)", "",
+             "1-NN trains nothing and draws no random number. So its main-grid row and a later row of the same cell "
+             "differ only in the machine and session that ran them. Each new machine rebuilds the datasets from the "
+             "same sources and seeds. The later rows are the backbones grid's and the reruns in "
+             "`benchmarks/results/reruns.jsonl`. The first rows of a rerun can agree with the earlier run to the "
+             "last digit, or they can drift apart in the last bits until some episodes diverge. Rows of one table "
+             "that were run in different sessions carry this noise too.", "",
+             "| cell | later row | episodes | main grid | later | episodes within 1e-3 | largest per-episode gap |",
+             "|---|---|---|---|---|---|---|"]
+    for name, source, n, x, y in pairs:
+        gap = np.abs(x - y)
+        lines.append(f"| {name} | {source} | {n} | {_fmt(float(x.mean()))} | {_fmt(float(y.mean()))} | "
+                     f"{int((gap <= 1e-3).sum())} of {n} | {_fmt(float(gap.max()))} |")
+    return lines + [""]
 
 
 def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> list[str]:

@@ -575,3 +575,15 @@ def test_bet_bins_scores_both_bin_choices_on_the_validation_seeds(datasets_path,
     for row in rec["rows"]:
         assert row["loss_bin"] == 0.0 and row["loss_offset"] > 0 and row["sample"] == row["argmax"]
         assert math.isfinite(row["sample"])
+
+
+def test_rerun_section_compares_each_later_1nn_row_with_the_main_grid_episode_by_episode():
+    cell = {"task": "door-expert", "num_episodes": 10}
+    main = [{"method": "nn1", "cell": cell, "normalized_per_episode": [100.0, 50.0, 0.0, 10.0]},
+            {"method": "mlp_bc", "cell": cell, "normalized_per_episode": [1.0] * 4}]
+    later = {"method": "nn1", "cell": cell, "normalized_per_episode": [100.0, 50.0004, 30.0], "rerun_date": "2026-12-21"}
+    lines = benchmark._rerun_section(main, [], [later])
+    row = next(line for line in lines if line.startswith("| door-expert"))
+    # the first 3 episodes (the shorter row): means 50.0 and 60.0, 2 of 3 within 1e-3, the largest gap 30
+    assert row == "| door-expert 10 demos | rerun 2026-12-21 | 3 | 50.0 | 60.0 | 2 of 3 | 30.0 |"
+    assert benchmark._rerun_section(main, [], []) == []  # nothing to compare: no section
