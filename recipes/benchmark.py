@@ -1677,8 +1677,9 @@ def _rerun_section(main: list[dict], bb: list[dict], reruns: list[dict] | None =
 
 def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> list[str]:
     """The backbone tables: one per network input normalization (the recipe default first), and within it one
-    for BeT rows evaluated with argmax bins, apart from the official multinomial draw. 1-NN trains nothing: it
-    joins every table that has its cell; TorchRL's DiffusionActor reads no normalization: every sampled table."""
+    per BeT bin setting other than the official one (argmax bins, another K; see :func:`bet_variant`). 1-NN
+    trains nothing: it joins every table that has its cell; TorchRL's DiffusionActor reads no normalization: it
+    joins every official table that has its cell."""
     lines: list[str] = []
     default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
     # rows that read no normalization (1-NN, TorchRL's DiffusionActor) join every section that has their cell

@@ -225,6 +225,9 @@ def test_bet_sampling_setting_reaches_the_actor_and_bad_values_name_the_key(data
                 torch.testing.assert_close(actions[(mode, seed)], expected)
     torch.testing.assert_close(actions[("argmax", 0)], actions[("argmax", 1)])
     assert not torch.equal(actions[("sample", 0)], actions[("sample", 1)])
+    # a checkpoint written before the setting existed resumes under the default (rollouts only: like eval.*)
+    before = {**cfg, "backbone": {k: v for k, v in cfg["backbone"].items() if k != "sampling"}}
+    assert utils.config_differences(before, cfg) == {}
     bad = {**cfg, "backbone": {**cfg["backbone"], "sampling": "greedy"}}
     with pytest.raises(ValueError, match="'backbone.sampling' is 'greedy'; use 'sample'.*or 'argmax'"):
         utils.validate_config(bad)

@@ -287,6 +287,7 @@ def default_run_dir(cfg: Mapping[str, Any], root: str | os.PathLike = "outputs")
 #: ``run_dir``: the same folder may be spelled differently; ``download``: where the same dataset comes from.
 RESUMABLE_KEYS: tuple[str, ...] = (
     "optim.steps", "eval.*", "logger.*", "progress", "checkpoint.*", "run_dir", "download", "search.*",
+    "backbone.sampling",  # how BeT picks its bin in rollouts only (training reads every bin): as eval.* and search.*
 )
 
 
