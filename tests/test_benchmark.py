@@ -368,11 +368,12 @@ def test_backbones_report_has_one_section_per_normalization(tmp_path):
     out = tmp_path / "results.md"
     benchmark.main(["--report-only", "--out", str(out)])
     text = out.read_text()
-    heads = [line for line in text.splitlines() if line.startswith("## Backbones")]
+    every = [line for line in text.splitlines() if line.startswith("## Backbones")]
+    heads = [line for line in every if "(BeT: " not in line]  # the tables of other BeT bin settings: own test
     assert heads == ["## Backbones (diffusion and behaviour transformers)",
                      "## Backbones (diffusion and behaviour transformers) (network input isotropic, not the recipe's "
                      "default)"]
-    default = text.split(heads[0] + "\n", 1)[1].split(heads[1], 1)[0]
+    default = text.split(heads[0] + "\n", 1)[1].split(every[every.index(heads[0]) + 1], 1)[0]
     assert "network input `none`" in default and "`isotropic`" not in default.split("\n- Eval", 1)[0]
     bb = [json.loads(line) for p in sorted((ROOT / "benchmarks" / "results").glob("backbones*.jsonl"))
           for line in p.read_text().splitlines()]
