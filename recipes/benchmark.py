@@ -1297,7 +1297,7 @@ class _Serial:
 BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
                          "bet_interp", "torchrl_diffusion")
 RAW_INPUT_METHODS = ("torchrl_diffusion",)  # as shipped: no input normalization, so not keyed or reported by one
-BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")
+BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")  # utils.BET_METHODS, here without importing torch for the report
 
 
 def bet_variant(row: dict) -> tuple[str, int] | None:
@@ -1343,7 +1343,7 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
     for seed in args.seeds:
         for method in methods:
             over: dict = {}
-            if method in ("bet", "mcnn_bet", "bet_interp"):
+            if method in BET_GRID_METHODS:
                 steps = args.bet_steps or args.steps
                 if args.bet_trunk == "small":
                     over.update(SMALL_BET_TRUNK)
@@ -1497,7 +1497,7 @@ def _best_rows(rows: list[dict]) -> list[dict]:
 
 def _trunk(r: dict) -> str:
     o = r.get("overrides") or {}
-    if r["method"] in ("bet", "mcnn_bet", "bet_interp"):
+    if r["method"] in BET_GRID_METHODS:
         return f"{o.get('backbone.n_layer', 6)}x{o.get('backbone.n_head', 6)}x{o.get('backbone.n_embd', 120)}"
     return ""
 
@@ -1730,7 +1730,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
     steps = {}
     for r in bb:
         if r["method"] != "nn1":
-            steps.setdefault("bet" if r["method"] in ("bet", "mcnn_bet", "bet_interp") else "diffusion", set()).add(
+            steps.setdefault("bet" if r["method"] in BET_GRID_METHODS else "diffusion", set()).add(
                 (r["steps"], r["lr"], r.get("batch_size", 256), _trunk(r)))
     lines = [f"## Backbones (diffusion and behaviour transformers){title_suffix}", "",
              "Command: `python recipes/benchmark.py --grid backbones` with the budget flags below (cache "
