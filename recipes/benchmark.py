@@ -1408,7 +1408,7 @@ def run_backbone_job(job: dict) -> list[dict]:
     base = {k: job[k] for k in ("key", "grid", "cell", "seed", "episodes", "steps")}
     base.update(n_train=int(ds.obs.shape[0]), n_episodes_data=ds.num_episodes, overrides=job["overrides"],
                 input_norm=cfg["network"]["input_norm"], lr=cfg["optim"]["lr"], batch_size=int(cfg["optim"]["batch_size"]),
-                val_episodes=job["val_episodes"])
+                val_episodes=job["val_episodes"], **_search_record(ds))
     torch.manual_seed(job["seed"])
     policy, loss, _ = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
     if loss is None:  # nn1

@@ -447,6 +447,8 @@ def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
     (shared_job,) = benchmark._share_bet_training([dict(bet), dict(interp)])
     shared = benchmark.run_backbone_job(shared_job)
     assert [r["method"] for r in shared] == ["bet", "bet_interp"] and shared[1]["key"] == interp["key"]
+    # every backbone row records how its evaluations searched the memories (the report's leave-one-out note reads it)
+    assert all(r["eval_search_options"] == separate["eval_search_options"] and "eval_search" in r for r in shared)
     for k in ("normalized_per_episode", "lamda", "best_step", "best_lamda", "validation", "validation_variant"):
         assert shared[1][k] == separate[k], k
     assert shared[1]["best"]["normalized_per_episode"] == separate["best"]["normalized_per_episode"]
@@ -588,3 +590,17 @@ def test_rerun_section_compares_each_later_1nn_row_with_the_main_grid_episode_by
     # the first 3 episodes (the shorter row): means 50.0 and 60.0, 2 of 3 within 1e-3, the largest gap 30
     assert row == "| door-expert 10 demos | rerun 2026-12-21 | 3 | 50.0 | 60.0 | 2 of 3 | 30.0 |"
     assert benchmark._rerun_section(main, [], []) == []  # nothing to compare: no section
+
+
+def test_a_backbone_row_records_how_its_evaluation_searched_the_memories(datasets_path):
+    """The report names cells whose variant rows searched through the old leave-one-out index by the absence of
+    ``eval_search_options``; so a backbone row made today must carry it (1-NN: the cheapest backbone-grid row)."""
+    args = benchmark.build_parser().parse_args(
+        ["--grid", "backbones", "--tasks", "door-human", "--num-episodes", "3", "--methods", "nn1",
+         "--adroit-episodes", "1"])
+    (job,) = benchmark._jobs(args)
+    (row,) = benchmark.run_backbone_job(job)
+    assert row["method"] == "nn1" and row["eval_search"] == "auto"
+    assert row["eval_search_options"]["warmup_queries"] > 0
+    assert benchmark._loo_search_note([(json.dumps(row["cell"], sort_keys=True), "diffusion_interp",
+                                        [dict(row, n_train=100_000)])]) == []
