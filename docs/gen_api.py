@@ -42,6 +42,7 @@ MODULES = [
     "torchrl_mcnn.data.windows",
     "torchrl_mcnn.envs.factory",
     "torchrl_mcnn.evaluation",
+    "torchrl_mcnn.modules.dynamics",
     "torchrl_mcnn.selection",
     "torchrl_mcnn.rendering",
 ]

@@ -168,8 +168,10 @@ def _jobs(args) -> list[dict]:
                 episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 norm = args.input_norm or _base_cfg(args)["network"]["input_norm"]
                 # keys made before the input normalization joined them were all isotropic: those stay valid
+                criterion = getattr(args, "holdout_criterion", "action_error")
                 jobs.append(dict(grid=grid, cell=cell, method="select", seed=list(args.seeds), seeds=list(args.seeds),
-                                 episodes=episodes, overrides={}, select_interval=args.select_interval,
+                                 episodes=episodes, select_interval=args.select_interval,
+                                 overrides={} if criterion == "action_error" else {"select.criterion": criterion},
                                  input_norm=None if norm == "isotropic" else norm,
                                  val_scheme=None if args.val_seeds == "shared" else args.val_seeds))
                 continue
@@ -319,11 +321,22 @@ def run_select_cell(job: dict) -> list[dict]:
         es_step = choose_candidate(val, higher_is_better=True)
         snaps.load(es_step, policy)
         variant_val = utils.rollout_variant_table(policy, ds, cfg)
-        holdout = utils.holdout_table(ds, cfg, seed)
+        holdout_info: dict = {}
+        holdout = utils.holdout_table(ds, cfg, seed, info=holdout_info)
         per_seed[seed] = dict(policy=policy, snaps=snaps, val=val, es_step=es_step, variant_val=variant_val,
-                              holdout=holdout, history=history, seconds=time.perf_counter() - t0,
-                              input_norm=cfg["network"]["input_norm"], norm_choice=norm_choice)
+                              holdout=holdout, holdout_info=holdout_info, history=history,
+                              seconds=time.perf_counter() - t0, input_norm=cfg["network"]["input_norm"],
+                              norm_choice=norm_choice)
     seeds = job["seeds"]
+    criterion = cfg["select"].get("criterion", "action_error")
+    model_errors = [e for s in seeds for e in per_seed[s]["holdout_info"].get("model_one_step_error", [])]
+    if criterion == "auto":  # one criterion per cell, from every seed's fold models, so the pooled tables agree
+        bar = float(cfg["select"].get("model_max_error", 0.5))
+        used = "closed_loop" if float(np.mean(model_errors)) < bar else "action_error"
+        for s in seeds:
+            per_seed[s]["holdout"] = per_seed[s]["holdout_info"]["tables"][used]
+    else:
+        used = criterion
     pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds])) for c in per_seed[seeds[0]]["variant_val"]}
     rollout_choice = utils.parse_candidate(choose_candidate(pooled_val, higher_is_better=True))
     steps = per_seed[seeds[0]]["snaps"].steps()
@@ -345,7 +358,9 @@ def run_select_cell(job: dict) -> list[dict]:
                 **({"input_norm_chosen": d["input_norm"], "input_norm_heldout_mse": d["norm_choice"]["heldout_mse"]}
                    if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
-                "val_episodes": job["val_episodes"], **_search_record(ds)}
+                "val_episodes": job["val_episodes"], **_search_record(ds),
+                **({"holdout_criterion": criterion, "holdout_criterion_used": used,
+                    "model_one_step_error": model_errors} if criterion != "action_error" else {})}
 
         def emit(method, actor, base=base, seed=seed, d=d, t1=t1, **extra):
             r, diag = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
@@ -726,7 +741,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     # one section per network input normalization the select grid ran with, the recipe's default first
     # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
     def sel_group(r):
-        return r.get("input_norm", "isotropic"), r.get("val_scheme", "shared")
+        return r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error")
 
     # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
     # (one per cell, seed and normalization: they do not depend on the validation scheme)
@@ -734,9 +749,10 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"]:
         norm_rows.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
                              {**r, "input_norm": r.get("input_norm", "isotropic")})
-    for norm, scheme in sorted({sel_group(r) for r in sel_rows},
-                               key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[0])):
-        lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme)], by,
+    for norm, scheme, crit in sorted({sel_group(r) for r in sel_rows},
+                                     key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error",
+                                                    g[0], g[2])):
+        lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme, crit)], by,
                                  list(norm_rows.values()), default=norm == default_norm)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
@@ -835,6 +851,25 @@ def _loo_search_note(entries) -> list[str]:
                 "scores 48.2 (`docs/reliability.md`); new rows tune it on the rollout's first 1000 lookups."]
 
 
+def _criterion_text(criterion: str, sel: list[dict]) -> str:
+    """How a select section's holdout rows scored the candidates, when not by held-out action error."""
+    text = ("; **here by `select.criterion=" + criterion + "`**: each fold also fits a dynamics model on its training "
+            "episodes and runs every candidate from each held-out episode's first state for the episode's length, "
+            "scored by the mean squared z-scored distance to the demonstrated states")
+    if criterion == "auto":
+        text += (", used in a cell when the fold models' mean one-step error on their held-out episodes is below "
+                 "`select.model_max_error` (0.5; 1.0 is no better than the mean change), else the action error")
+    used = {}
+    for r in sel:
+        if r["method"] == "mcnn_interp_holdout" and r.get("model_one_step_error"):
+            used[" ".join(_cell_name(r["cell"]))] = (r.get("holdout_criterion_used"),
+                                                     float(np.mean(r["model_one_step_error"])))
+    if used:
+        text += (" (per cell, the criterion used and the models' mean held-out one-step error: "
+                 + "; ".join(f"{c}: {u}, {e:.3f}" for c, (u, e) in sorted(used.items())) + ")")
+    return text
+
+
 def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
@@ -851,9 +886,11 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
     scheme = first.get("val_scheme", "shared")
+    criterion = first.get("holdout_criterion", "action_error")
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         "" if default else f"; network input {own_norm}, not the recipe's default") + (
-        "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + ")"
+        "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + (
+        "" if criterion == "action_error" else f"; holdout criterion `{criterion}`") + ")"
     if scheme == "per_seed":
         val_text = (f"validation seeds of training seed s from {VAL_SEED} + {VAL_SEED_STRIDE} s, so the pooled evidence "
                     "holds distinct episodes for every seed")
@@ -862,7 +899,9 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
                     "network (lambda 0) is pooled over the same episodes three times; the per-seed scheme fixes this")
     lines = [title, "",
              f"Command: `python recipes/benchmark.py --grid select --input-norm {own_norm} --val-seeds {scheme} "
-             f"--val-episodes {first.get('val_episodes', 10)} --workers 2` (one job per cell, "
+             f"--val-episodes {first.get('val_episodes', 10)}"
+             + ("" if criterion == "action_error" else f" --holdout-criterion {criterion}")
+             + " --workers 2` (one job per cell, "
              "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
              f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
              f"{first.get('select_interval')} steps. "
@@ -873,7 +912,9 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              "seeds. **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
              "step) scored by its held-out action error, pooled over folds and seeds (a fold with more than 50,000 "
              "held-out rows, only the 1M-step PointMaze cells, scores a seeded sample of 50,000: "
-             "`select.holdout_max_rows`). One choice per cell and mode; each "
+             "`select.holdout_max_rows`)"
+             + ("" if criterion == "action_error" else _criterion_text(criterion, sel))
+             + ". One choice per cell and mode; each "
              f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
              "main grid's (same data, same eval seeds); MLP-BC rows at other input normalizations are the `norms` grid's "
              "(`python recipes/benchmark.py --grid norms --norms none`) or the select grid's at that normalization "
@@ -1174,6 +1215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-seeds", default="per_seed", choices=["per_seed", "shared"],
                    help="select grid: each training seed validates on its own episode seeds (per_seed) or all on "
                         f"the same ones from {VAL_SEED} (shared, the grid's first rows)")
+    p.add_argument("--holdout-criterion", default="action_error", choices=["action_error", "closed_loop", "auto"],
+                   help="select grid: what holdout selection scores candidates by (the recipe's select.criterion; "
+                        "auto: the closed loop in a dynamics model where that model predicts held-out episodes well)")
     p.add_argument("--ablation-seeds", type=int, default=2)
     p.add_argument("--ablation-episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)

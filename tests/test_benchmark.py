@@ -219,6 +219,29 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     assert set(seen) - validation == {benchmark.EVAL_SEED}  # the eval seeds only for the rows' scores
 
 
+def test_select_cell_with_the_auto_criterion_decides_once_per_cell(datasets_path, monkeypatch):
+    """--holdout-criterion auto: the key carries it (the default's keys stay as they were), every seed's fold models
+    are pooled into one decision per cell, and the holdout rows record it; no validation or eval seed is read for
+    the holdout choice (the rollout rows read their own validation seeds)."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-human", "--seeds", "0", "1", "--steps", "20",
+            "--select-interval", "10", "--val-episodes", "1"]
+    plain = benchmark._jobs(parse(cell))[0]
+    job = benchmark._jobs(parse([*cell, "--holdout-criterion", "auto"]))[0]
+    assert "criterion" not in plain["key"] and '"select.criterion": "auto"' in job["key"]
+    job["episodes"] = 1
+    job["overrides"].update({"select.model_steps": 20, "select.closed_loop_max_episodes": 1})
+    rows = benchmark.run_select_cell(job)
+    held = [r for r in rows if r["method"] == "mcnn_interp_holdout"]
+    assert len(held) == 2 and {r["holdout_criterion"] for r in rows} == {"auto"}
+    errors = held[0]["model_one_step_error"]
+    assert len(errors) == 2 * 3 and all(e > 0 for e in errors)  # 2 seeds x 3 folds
+    used = {r["holdout_criterion_used"] for r in rows}
+    assert used == {"closed_loop" if sum(errors) / len(errors) < 0.5 else "action_error"}
+    report = benchmark._select_section(rows, {})
+    assert "holdout criterion `auto`" in report[0] and "--holdout-criterion auto" in report[2]
+
+
 def _online_record(row, actor, loss, seed, scores, final, budget_extra=None):
     budget = {"task": "door-expert", "num_episodes": 5, "num_steps": None, "seed": seed, "offline_steps": 2000,
               "frames": 10000, "utd": 0.25, "eval_interval": 2000, "eval_episodes": 10, "offline_objective": "bc",

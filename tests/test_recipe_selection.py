@@ -132,6 +132,10 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
         ("select.mode", "oracle", "select.mode' is 'oracle'"),
         ("select.folds", 1, "select.folds"),
         ("select.holdout_max_rows", 0, "select.holdout_max_rows"),
+        ("select.criterion", "oracle", "select.criterion' is 'oracle'"),
+        ("select.model_max_error", 0, "select.model_max_error"),
+        ("select.closed_loop_max_episodes", 0, "select.closed_loop_max_episodes"),
+        ("select.model_steps", 0, "select.model_steps"),
         ("interp.ks", [0], "interp.ks"),
         ("interp.lambdas", [float("nan")], "interp.lambdas"),
         ("network.input_norm", "pca", "network.input_norm' is 'pca'"),
@@ -139,8 +143,10 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
 )
 def test_selection_config_errors(tmp_path, key, value, message):
     cfg = _cfg(tmp_path, method="mcnn_interp")
-    if key in ("select.folds", "select.holdout_max_rows"):
+    if key.startswith("select.") and key != "select.mode":
         cfg["select"]["mode"] = "holdout"
+    if key in ("select.model_max_error", "select.closed_loop_max_episodes", "select.model_steps"):
+        cfg["select"]["criterion"] = "auto"
     section, name = key.split(".")
     cfg[section][name] = value
     with pytest.raises(ValueError, match=message):
@@ -301,3 +307,42 @@ def test_input_norm_auto_cache_is_not_reused_for_another_config(datasets_path, t
     monkeypatch.setattr(utils, "holdout_table", lambda *a, **k: calls.append(1) or real(*a, **k))
     utils.resolve_input_norm(utils.make_dataset(other), other, 0, run_dir=run_dir)
     assert len(calls) == len(utils.AUTO_INPUT_NORMS)  # chosen again
+
+
+def test_closed_loop_criterion_never_rolls_out_and_records_its_models(datasets_path, tmp_path, monkeypatch):
+    """select.criterion=closed_loop: the candidates run in each fold's dynamics model, never in the simulator; the
+    choice minimises the closed-loop table, and the selection records the criterion and the models' errors."""
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"].update(mode="holdout", criterion="closed_loop", model_steps=50, closed_loop_max_episodes=1)
+    seen_seeds = _spy_eval_seeds(monkeypatch)
+    final = train.run(cfg)
+    sel = final["selection"]
+    assert set(seen_seeds) == {1000}  # the final evaluation only
+    assert sel["criterion"] == "closed_loop" and len(sel["model_one_step_error"]) == 2  # one model per fold
+    assert all(e > 0 for e in sel["model_one_step_error"])
+    errors = sel["holdout_errors"]
+    chosen = utils.candidate_key(sel["chosen"]["k"], sel["chosen"]["lamda"], sel["chosen"]["step"])
+    candidates = [utils.candidate_key(k, lam, st) for st in (30, 60) for k, lam in utils.variant_candidates(cfg)]
+    assert errors[chosen] == min(errors[c] for c in candidates)
+
+
+def test_auto_criterion_trusts_the_model_only_below_its_error_bar(datasets_path, tmp_path):
+    """select.criterion=auto gives the closed-loop table when the models' held-out one-step error is below
+    select.model_max_error and the action-error table otherwise, each equal to asking for it by name."""
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["select"].update(mode="holdout", model_steps=30, closed_loop_max_episodes=1)
+    ds = utils.make_dataset(cfg)
+
+    def table(**sel):
+        info = {}
+        return utils.holdout_table(ds, {**cfg, "select": {**cfg["select"], **sel}}, 0, info=info), info
+
+    closed, info_c = table(criterion="closed_loop")
+    action, info_a = table(criterion="action_error")
+    assert info_c["criterion"] == "closed_loop" and info_a == {"criterion": "action_error"}
+    assert set(closed) == set(action) and closed != action
+    trusted, info = table(criterion="auto", model_max_error=1e9)
+    assert info["criterion"] == "closed_loop" and trusted == closed
+    assert info["model_one_step_error"] == info_c["model_one_step_error"]
+    refused, info = table(criterion="auto", model_max_error=1e-12)
+    assert info["criterion"] == "action_error" and refused == action

@@ -36,9 +36,18 @@ from tensordict import TensorDict
 
 from torchrl_mcnn.functional import squash
 from torchrl_mcnn.memories.bank import MemoryBank
+from torchrl_mcnn.modules.dynamics import DynamicsModel
 from torchrl_mcnn.modules.mcnn import MCNNActor, knn_memory_term
 
-__all__ = ["leave_episodes_out", "variant_action_errors", "nearest_memories", "choose_candidate", "SELECTION_MODES"]
+__all__ = [
+    "leave_episodes_out",
+    "variant_action_errors",
+    "closed_loop_errors",
+    "nearest_memories",
+    "choose_candidate",
+    "SELECTION_MODES",
+    "HOLDOUT_CRITERIA",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +56,12 @@ _METRICS = {"mse": lambda e: e.pow(2).mean(), "mae": lambda e: e.abs().mean()}
 
 #: How the recipe chooses lambda, k and the stopping step.
 SELECTION_MODES = ("rollout", "holdout")
+
+#: What holdout selection scores a candidate by (``select.criterion``): its held-out action error
+#: (:func:`variant_action_errors`), its closed-loop tracking error in a dynamics model fitted on the other
+#: episodes (:func:`closed_loop_errors`), or ``"auto"``: the closed loop where that model predicts the held-out
+#: episodes' state changes well (one-step error below ``select.model_max_error``), else the action error.
+HOLDOUT_CRITERIA = ("action_error", "closed_loop", "auto")
 
 
 def leave_episodes_out(
@@ -144,6 +159,122 @@ def variant_action_errors(
             pred = a_m * w + (1 - w) * network
             errors[(int(k), float(lam))] = float(_METRICS[metric](pred - target))
     return errors
+
+
+def closed_loop_errors(
+    actor: MCNNActor,
+    memory_observations: torch.Tensor,
+    memory_actions: torch.Tensor,
+    model: DynamicsModel,
+    observations: torch.Tensor,
+    episodes: torch.Tensor,
+    *,
+    ks: Sequence[int] = (1, 10),
+    lambdas: Sequence[float] = (0.0, 0.3, 1.0, 3.0, 10.0, 1e9),
+    max_episodes: int | None = None,
+    seed: int = 0,
+    bound: float = 50.0,
+) -> dict[tuple[int, float], float]:
+    """Closed-loop tracking error of every ``(k, lambda)`` variant around ``actor``'s network, in a learned model.
+
+    Each candidate starts from the first state of every held-out episode and runs in ``model`` (a
+    :class:`~torchrl_mcnn.modules.dynamics.DynamicsModel` fitted on the *other* episodes) for that episode's
+    length; its error is the mean, over the episodes' steps after the first, of the squared distance between
+    the simulated and the demonstrated state, z-scored as ``actor.memory_bank`` is and averaged over the
+    coordinates. Unlike the held-out action error it sees compounding errors: a candidate whose actions drift
+    the state away from the demonstrations pays for it at every later step. It is only as good as the model:
+    check the model's held-out :func:`~torchrl_mcnn.modules.dynamics.one_step_error` first (``docs/analysis.md``
+    measures both). A simulated state is held within ``bound`` standard deviations of the memories' mean, so a
+    diverging model gives a large, finite error. One memory search and one network pass per step serve every
+    candidate.
+
+    Args:
+        memory_observations, memory_actions: the memories (the training episodes' points), as in
+            :func:`variant_action_errors`.
+        observations, episodes: the held-out episodes' states and ids, rows contiguous per episode and in time
+            order.
+        max_episodes: simulate at most this many held-out episodes (a seeded sample); ``None``: all.
+        seed: the sample's seed.
+
+    Returns:
+        ``{(k, lambda): mean squared z-scored state error}``.
+
+    Raises:
+        ValueError: if ``max(ks)`` exceeds the number of memories, no held-out episode has two steps, the rows
+            of an episode are not contiguous, or ``max_episodes < 1``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_mcnn.modules import MCNNActor
+        >>> from torchrl_mcnn.memories import MemoryBank
+        >>> from torchrl_mcnn.modules.dynamics import fit_dynamics_model
+        >>> g = torch.Generator().manual_seed(0)
+        >>> episodes = torch.arange(300) // 50                        # 6 episodes of 50 steps: s' = s + 0.1 a
+        >>> act = torch.rand(300, 2, generator=g) * 2 - 1
+        >>> obs = torch.zeros(300, 2)
+        >>> for t in range(1, 300):
+        ...     obs[t] = 0 if episodes[t] != episodes[t - 1] else obs[t - 1] + 0.1 * act[t - 1]
+        >>> train, held = episodes < 4, episodes >= 4
+        >>> model = fit_dynamics_model(obs[train], act[train], episodes[train], steps=300, seed=0)
+        >>> actor = MCNNActor(MemoryBank.from_tensors(obs[train], act[train]), torch.nn.Linear(2, 2), lamda=1.0)
+        >>> errors = closed_loop_errors(actor, obs[train], act[train], model, obs[held], episodes[held],
+        ...                             ks=[1], lambdas=[0.0, 1e9])
+        >>> sorted(errors)
+        [(1, 0.0), (1, 1000000000.0)]
+    """
+    from torchrl_mcnn.modules.dynamics import consecutive_pairs
+
+    if max(ks) > memory_observations.shape[0]:
+        raise ValueError(f"closed_loop_errors: k={max(ks)} but only {memory_observations.shape[0]} memories.")
+    if max_episodes is not None and max_episodes < 1:
+        raise ValueError(f"closed_loop_errors: max_episodes must be >= 1 or None, got {max_episodes}.")
+    consecutive_pairs(observations, memory_actions.new_zeros(observations.shape[0], 1), episodes)  # checks the rows
+    ids, counts = torch.unique_consecutive(episodes, return_counts=True)
+    keep = counts >= 2
+    ids, counts = ids[keep], counts[keep]
+    if ids.numel() == 0:
+        raise ValueError("closed_loop_errors: no held-out episode has two steps, so there is nothing to track.")
+    if max_episodes is not None and ids.numel() > max_episodes:
+        pick = torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))[: int(max_episodes)]
+        ids, counts = ids[pick], counts[pick]
+    n_e, horizon, dim = ids.numel(), int(counts.max()), observations.shape[1]
+    tracks = observations.new_zeros(n_e, horizon, dim)
+    mask = torch.zeros(n_e, horizon, dtype=torch.bool)
+    for i, e in enumerate(ids.tolist()):
+        o = observations[episodes == e]
+        tracks[i, : o.shape[0]] = o
+        mask[i, : o.shape[0]] = True
+    blend, bank = actor.blend, actor.memory_bank
+    scaler = blend.action_scaler
+    loc, scale = bank.loc.to(observations.dtype), bank.scale.to(observations.dtype)
+    search = MemoryBank.from_tensors(
+        memory_observations, torch.zeros(memory_observations.shape[0], 1, dtype=memory_observations.dtype),
+        loc=bank.loc, scale=bank.scale, eps=0.0,
+    )
+    memory_norm = scaler.normalize(memory_actions.to(memory_observations.dtype))  # as the bank stores them
+    cands = [(int(k), float(lam)) for k in ks for lam in lambdas]
+    n_c, kmax = len(cands), max(ks)
+    states = tracks[:, 0].unsqueeze(0).expand(n_c, -1, -1).clone()  # (C, E, D)
+    low, high = loc - bound * scale, loc + bound * scale
+    error = torch.zeros(n_c, dtype=torch.float64)
+    with torch.no_grad():
+        for t in range(horizon - 1):
+            query = states.reshape(n_c * n_e, dim)
+            idx, dist = search.knn(query, kmax)
+            td = TensorDict({"observation": query}, [query.shape[0]])
+            raw = actor.backbone(actor.observation_scaler(td)).get(blend.in_keys[2])
+            network = (float(blend.lipschitz) * squash(raw, blend.squash)).reshape(n_c, n_e, -1)
+            neighbours = memory_norm[idx].reshape(n_c, n_e, kmax, -1)
+            dist = dist.reshape(n_c, n_e, kmax)
+            actions = torch.empty_like(network)
+            for c, (k, lam) in enumerate(cands):
+                a_m, w = knn_memory_term(neighbours[c, :, :k], dist[c, :, :k], lam, blend.temperature)
+                actions[c] = scaler.unnormalize(a_m * w + (1 - w) * network[c])
+            states = torch.maximum(torch.minimum(model(states, actions), high), low)
+            live = mask[:, t + 1].to(states.dtype)
+            error += (((states - tracks[:, t + 1]) / scale).pow(2).mean(-1) * live).sum(-1).double()
+    steps = float(mask[:, 1:].sum())
+    return {cand: float(error[c] / steps) for c, cand in enumerate(cands)}
 
 
 def nearest_memories(

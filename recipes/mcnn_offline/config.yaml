@@ -45,6 +45,12 @@ select:                   # how mlp_bc / mlp_bc_oversample / mcnn_interp choose 
   folds: 3                # holdout: leave-episodes-out folds
   holdout_max_rows: 50000 # holdout: score at most this many held-out rows per fold (a seeded uniform sample; the
                           # exact search is quadratic in the data); null: every row
+  criterion: action_error # holdout: action_error (held-out action MSE) | closed_loop (tracking error of each
+                          # candidate run in a dynamics model fitted on the other episodes) | auto (closed_loop
+                          # where that model's held-out one-step error < model_max_error); docs/analysis.md
+  model_steps: 5000       # closed_loop/auto: the dynamics model's training steps (per fold)
+  closed_loop_max_episodes: 100 # closed_loop/auto: held-out episodes simulated per fold (seeded sample); null: all
+  model_max_error: 0.5    # auto: 1.0 = the model predicts the held-out state change no better than its mean
 
 oversample:               # mlp_bc_oversample: the rebuttal baseline
   k: 5

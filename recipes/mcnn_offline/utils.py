@@ -37,7 +37,7 @@ from torchrl_mcnn.evaluation import EvalResult, evaluate
 from torchrl_mcnn.memories.builders import build_memories
 from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 from torchrl_mcnn.modules.trust_region import TrustRegionActor
-from torchrl_mcnn.selection import SELECTION_MODES
+from torchrl_mcnn.selection import HOLDOUT_CRITERIA, SELECTION_MODES
 from torchrl_mcnn.tasks import TASKS, TaskSpec
 
 logger = logging.getLogger("mcnn_offline")
@@ -149,6 +149,20 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
             _check_int(cfg, "select.folds", minimum=2, what=" (leave-episodes-out folds)")
             _check_int(cfg, "select.holdout_max_rows", minimum=1, optional=True,
                        what=" (held-out rows scored per fold; null: all)")
+            criterion = cfg["select"].get("criterion", "action_error")
+            if criterion not in HOLDOUT_CRITERIA:
+                raise ValueError(f"Config key 'select.criterion' is {criterion!r}; use one of "
+                                 f"{', '.join(HOLDOUT_CRITERIA)}.")
+            if criterion != "action_error":
+                _check_int(cfg, "select.model_steps", minimum=1, optional=True,
+                           what=" (the dynamics model's training steps)")
+                _check_int(cfg, "select.closed_loop_max_episodes", minimum=1, optional=True,
+                           what=" (held-out episodes simulated per fold; null: all)")
+                bar = cfg["select"].get("model_max_error", 0.5)
+                if isinstance(bar, bool) or not isinstance(bar, (int, float)) or not bar > 0:
+                    raise ValueError(f"Config key 'select.model_max_error' must be a positive number (the largest "
+                                     f"held-out one-step error at which select.criterion=auto trusts the dynamics "
+                                     f"model), got {bar!r}.")
         if method in INTERP_BACKBONE_METHODS and mode != "rollout":
             raise ValueError(f"Config key 'select.mode' is {mode!r}, but {method} chooses lambda on validation "
                              f"rollouts only: pass select.mode=rollout.")
@@ -1215,20 +1229,43 @@ def _with_input_norm(cfg: Mapping[str, Any], norm: str) -> dict:
 
 
 def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False,
-                  method: str = "mlp_bc", metric: str = "mse") -> dict[str, float]:
-    """Held-out action error of every (k, lambda, step) candidate, from leave-episodes-out folds.
+                  method: str = "mlp_bc", metric: str = "mse", info: dict | None = None) -> dict[str, float]:
+    """Held-out error of every (k, lambda, step) candidate, from leave-episodes-out folds (lower is better).
 
     For each fold the network of ``method`` (an MLP-BC-type method of :data:`SELECTED_METHODS`) is trained
     on the other episodes, with the same settings as the real run;
     at every ``select.interval`` steps each variant candidate, with the other episodes' points as
-    memories, is scored by its mean squared action error (normalized units; ``metric="mae"``: the mean
-    absolute error) on the held-out episodes.
-    The fold errors are averaged, weighted by the number of held-out rows. No rollout is run and no
-    evaluation or validation seed is read.
+    memories, is scored on the held-out episodes by ``select.criterion``:
+
+    - ``action_error`` (default): its mean squared action error (normalized units; ``metric="mae"``: the mean
+      absolute error) on the held-out states, averaged over folds weighted by held-out rows;
+    - ``closed_loop``: its closed-loop tracking error (:func:`torchrl_mcnn.selection.closed_loop_errors`) in a
+      dynamics model fitted on the fold's other episodes (``select.model_steps`` steps), from each held-out
+      episode's first state (at most ``select.closed_loop_max_episodes`` episodes per fold, a seeded sample),
+      averaged over folds weighted by simulated episodes;
+    - ``auto``: ``closed_loop`` when the fold models' mean one-step error on their held-out episodes is below
+      ``select.model_max_error`` (the model predicts the state change: 1.0 is no better than its mean), else
+      ``action_error``.
+
+    ``info`` (a dict), when given, receives ``criterion`` (the one used), for the model criteria each fold
+    model's ``model_one_step_error`` on its held-out episodes, and for ``auto`` both ``tables``. No rollout is run and no evaluation or
+    validation seed is read.
     """
-    from torchrl_mcnn.selection import leave_episodes_out, nearest_memories, variant_action_errors
+    from torchrl_mcnn.modules.dynamics import fit_dynamics_model, one_step_error
+    from torchrl_mcnn.selection import (
+        closed_loop_errors,
+        leave_episodes_out,
+        nearest_memories,
+        variant_action_errors,
+    )
 
     sel = cfg["select"]
+    criterion = sel.get("criterion", "action_error")
+    with_model = criterion in ("closed_loop", "auto")
+    with_action = criterion in ("action_error", "auto")
+    closed: dict[str, float] = {}
+    closed_weight = 0.0
+    model_errors: list[float] = []
     episodes = ds.data["episode"]
     folds = leave_episodes_out(episodes, int(sel["folds"]), seed=seed)
     ks = sorted({k for k, _ in variant_candidates(cfg)})
@@ -1250,27 +1287,68 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
         held_obs, held_act = ds.obs[rows], ds.act[rows]
         n_held = int(rows.numel())
         search: dict = {}
+        model = None
+        if with_model:  # every held-out episode whole (the row cap above is for the action error only)
+            held_rows = held.nonzero().squeeze(-1)
+            model = fit_dynamics_model(sub.obs, sub.act, episodes[train], steps=int(sel.get("model_steps", 5000)),
+                                       seed=seed * 100 + f)
+            model_errors.append(one_step_error(model, ds.obs[held_rows], ds.act[held_rows], episodes[held_rows]))
+            cl_obs, cl_eps = ds.obs[held_rows], episodes[held_rows]
+            n_cl = int(torch.unique(cl_eps).numel())
+            cap_eps = sel.get("closed_loop_max_episodes")
+            if cap_eps is not None:
+                n_cl = min(n_cl, int(cap_eps))
+        else:
+            cl_obs = cl_eps = cap_eps = None
+            n_cl = 0
 
         def fold_errors(step: int, policy=policy, sub=sub, held_obs=held_obs, held_act=held_act, n_held=n_held,
-                        search=search) -> dict:
+                        search=search, model=model, cl_obs=cl_obs, cl_eps=cl_eps, cap_eps=cap_eps, n_cl=n_cl,
+                        fold=f) -> dict:
             base = make_variant(policy, sub.obs, sub.act, k=1, lamda=0.0, temperature=float(cfg["interp"]["temperature"]))
-            if not search:  # the memories and the queries are the fold's: one search serves every snapshot
-                search["neighbours"] = nearest_memories(base, sub.obs, held_obs, max(1, *ks))
             # lamda 1e9 with k = 1 is the network alone (held-out points are not memories): MLP-BC's own error
-            errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=sorted({1, *ks}),
-                                         lambdas=list(dict.fromkeys([*lambdas, NETWORK_ONLY])),
-                                         neighbours=search["neighbours"], metric=metric)
-            for (k, lam), e in errs.items():
-                key = candidate_key(k, lam, step)
-                total[key] = total.get(key, 0.0) + e * n_held
+            all_ks, all_lambdas = sorted({1, *ks}), list(dict.fromkeys([*lambdas, NETWORK_ONLY]))
+            if with_action:
+                if not search:  # the memories and the queries are the fold's: one search serves every snapshot
+                    search["neighbours"] = nearest_memories(base, sub.obs, held_obs, max(1, *ks))
+                errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=all_ks,
+                                             lambdas=all_lambdas, neighbours=search["neighbours"], metric=metric)
+                for (k, lam), e in errs.items():
+                    key = candidate_key(k, lam, step)
+                    total[key] = total.get(key, 0.0) + e * n_held
+            if model is not None:
+                errs = closed_loop_errors(base, sub.obs, sub.act, model, cl_obs, cl_eps, ks=all_ks,
+                                          lambdas=all_lambdas, max_episodes=cap_eps, seed=seed * 100 + fold)
+                weight = float(n_cl)
+                for (k, lam), e in errs.items():
+                    key = candidate_key(k, lam, step)
+                    closed[key] = closed.get(key, 0.0) + e * weight
+                search["closed_weight"] = weight
             return {}
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
                      eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False)
         weight_sum += n_held
-        logger.info("holdout fold %d/%d: %d held-out rows from %d episodes", f + 1, len(folds), n_held,
-                    int(episodes[held].unique().numel()))
-    return {key: v / weight_sum for key, v in total.items()}
+        if model is not None:
+            closed_weight += search.get("closed_weight", 0.0)
+        logger.info("holdout fold %d/%d: %d held-out rows from %d episodes%s", f + 1, len(folds), n_held,
+                    int(episodes[held].unique().numel()),
+                    f"; dynamics model one-step error on them {model_errors[-1]:.3f}" if model is not None else "")
+    used = criterion
+    if criterion == "auto":
+        mean_error = sum(model_errors) / len(model_errors)
+        used = "closed_loop" if mean_error < float(sel.get("model_max_error", 0.5)) else "action_error"
+        logger.info("select.criterion=auto: the dynamics models' held-out one-step error is %.3f (threshold %s): %s",
+                    mean_error, sel.get("model_max_error", 0.5), used)
+    tables = {"closed_loop": {key: v / closed_weight for key, v in closed.items()} if with_model else None,
+              "action_error": {key: v / weight_sum for key, v in total.items()} if with_action else None}
+    if info is not None:
+        info["criterion"] = used
+        if model_errors:
+            info["model_one_step_error"] = model_errors
+        if criterion == "auto":  # both, for a caller that decides from several seeds' models (the select grid)
+            info["tables"] = tables
+    return tables[used]
 
 
 def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any], seed: int,
@@ -1291,7 +1369,7 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     info: dict[str, Any] = {"select": mode}
     early = bool(sel["early_stop"]) and bool(steps)
     if mode == "holdout":
-        table = holdout_table(ds, cfg, seed, method=method)
+        table = holdout_table(ds, cfg, seed, method=method, info=info)
         info["holdout_errors"] = table
         grid = steps if early else [last]
         if method == "mcnn_interp":

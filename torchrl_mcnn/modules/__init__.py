@@ -10,7 +10,9 @@
 * :mod:`~torchrl_mcnn.modules.probabilistic`: :class:`ProbabilisticMCNNActor` for SAC / IQL / CQL fine-tuning,
   :class:`LambdaSchedule` and :func:`share_memories`;
 * :mod:`~torchrl_mcnn.modules.trust_region`: :class:`TrustRegionActor` (the action within a radius of a frozen
-  snapshot: offline-to-online fine-tuning of a deterministic actor).
+  snapshot: offline-to-online fine-tuning of a deterministic actor);
+* :mod:`~torchrl_mcnn.modules.dynamics`: :class:`DynamicsModel` fitted on demonstrations, for the closed-loop
+  holdout criterion of :mod:`~torchrl_mcnn.selection`.
 """
 
 from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor, fit_action_bins, make_bet_env_transform
@@ -21,6 +23,7 @@ from torchrl_mcnn.modules.diffusion import (
     MCNNDiffusionActor,
     make_torchrl_diffusion_actor,
 )
+from torchrl_mcnn.modules.dynamics import DynamicsModel, fit_dynamics_model, one_step_error
 from torchrl_mcnn.modules.mcnn import MCNNActor, MCNNBlend, MemoryLookup, knn_memory_term
 from torchrl_mcnn.modules.mlp import MLPBCActor, make_mlp
 from torchrl_mcnn.modules.nonparametric import NearestNeighborActor, VINNActor
@@ -59,4 +62,7 @@ __all__ = [
     "ProbabilisticMCNNActor",
     "share_memories",
     "TrustRegionActor",
+    "DynamicsModel",
+    "fit_dynamics_model",
+    "one_step_error",
 ]
