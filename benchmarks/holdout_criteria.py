@@ -15,7 +15,10 @@ training episodes) runs every candidate from each held-out episode's first state
 ``model_track`` (declared beforehand as the one to judge) is the mean squared z-scored distance between the simulated
 and the demonstrated state at the same step, ``model_support`` the mean squared z-scored distance of each simulated
 state to its nearest memory. The record also keeps the model's one-step error on the training and the held-out
-episodes, so a model that does not generalise is visible beside the criterion it drives.
+episodes, so a model that does not generalise is visible beside the criterion it drives. The recipe's
+``select.criterion=closed_loop`` is the library's version of ``model_track``
+(:func:`torchrl_mcnn.selection.closed_loop_errors`, z-scored with the memory bank's scales); this script keeps the
+implementation that produced ``results/holdout_criteria_closed_loop.jsonl``, with ``model_support`` beside it.
 
     python benchmarks/holdout_criteria.py --task pointmaze-umaze --num-steps 10000 --seed 0
     python benchmarks/holdout_criteria.py --task door-expert --num-episodes 10 --seed 0
