@@ -346,3 +346,19 @@ def test_auto_criterion_trusts_the_model_only_below_its_error_bar(datasets_path,
     assert info["model_one_step_error"] == info_c["model_one_step_error"]
     refused, info = table(criterion="auto", model_max_error=1e-12)
     assert info["criterion"] == "action_error" and refused == action
+
+
+def test_input_norm_auto_scores_by_action_error_whatever_the_holdout_criterion(datasets_path, tmp_path, monkeypatch):
+    """network.input_norm=auto is documented (and measured) as the held-out action error: a run whose own selection
+    uses select.criterion=closed_loop still chooses its input normalization by the action error."""
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    cfg["network"]["input_norm"] = "auto"
+    cfg["select"].update(mode="holdout", criterion="closed_loop")
+    ds = utils.make_dataset(cfg)
+    seen = []
+    real = utils.holdout_table
+    monkeypatch.setattr(utils, "holdout_table",
+                        lambda ds, c, seed, **k: seen.append(c["select"]["criterion"]) or real(ds, c, seed, **k))
+    resolved, record = utils.resolve_input_norm(ds, cfg, 0)
+    assert seen == ["action_error"] * len(utils.AUTO_INPUT_NORMS)
+    assert resolved["select"]["criterion"] == "closed_loop" and record["chosen"] in utils.AUTO_INPUT_NORMS

@@ -1208,7 +1208,10 @@ def resolve_input_norm(ds: Dataset, cfg: Mapping[str, Any], seed: int,
             return _with_input_norm(cfg, record["chosen"]), record
     errors = {}
     for norm in AUTO_INPUT_NORMS:
-        table = holdout_table(ds, _with_input_norm(cfg, norm), seed, method="mlp_bc")
+        # always the held-out action error (what was measured to rank the normalizations), whatever
+        # select.criterion the run's own selection uses
+        fold_cfg = {**_with_input_norm(cfg, norm), "select": {**cfg["select"], "criterion": "action_error"}}
+        table = holdout_table(ds, fold_cfg, seed, method="mlp_bc")
         last = max(parse_candidate(c)["step"] for c in table)
         errors[norm] = table[candidate_key(1, NETWORK_ONLY, last)]
     chosen = min(AUTO_INPUT_NORMS, key=lambda n: (errors[n], AUTO_INPUT_NORMS.index(n)))
