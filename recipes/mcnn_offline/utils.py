@@ -1279,7 +1279,7 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
         sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
         policy, loss, _ = make_policy(method, sub, cfg, seed=seed * 100 + f)
         rb = make_replay_buffer(sub, cfg, method, seed=seed)
-        rows = held.nonzero().squeeze(-1)
+        held_rows = rows = held.nonzero().squeeze(-1)
         cap = sel.get("holdout_max_rows")
         if cap is not None and rows.numel() > int(cap):
             # a uniform sample of the held-out rows (seeded): the exact search of every held-out row among the
@@ -1292,7 +1292,6 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
         search: dict = {}
         model = None
         if with_model:  # every held-out episode whole (the row cap above is for the action error only)
-            held_rows = held.nonzero().squeeze(-1)
             model = fit_dynamics_model(sub.obs, sub.act, episodes[train], steps=int(sel.get("model_steps", 5000)),
                                        seed=seed * 100 + f)
             model_errors.append(one_step_error(model, ds.obs[held_rows], ds.act[held_rows], episodes[held_rows]))
@@ -1312,7 +1311,7 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
             # lamda 1e9 with k = 1 is the network alone (held-out points are not memories): MLP-BC's own error
             all_ks, all_lambdas = sorted({1, *ks}), list(dict.fromkeys([*lambdas, NETWORK_ONLY]))
             if with_action:
-                if not search:  # the memories and the queries are the fold's: one search serves every snapshot
+                if "neighbours" not in search:  # the memories and the queries are the fold's: one search serves every snapshot
                     search["neighbours"] = nearest_memories(base, sub.obs, held_obs, max(1, *ks))
                 errs = variant_action_errors(base, sub.obs, sub.act, held_obs, held_act, ks=all_ks,
                                              lambdas=all_lambdas, neighbours=search["neighbours"], metric=metric)
@@ -1322,18 +1321,15 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
             if model is not None:
                 errs = closed_loop_errors(base, sub.obs, sub.act, model, cl_obs, cl_eps, ks=all_ks,
                                           lambdas=all_lambdas, max_episodes=cap_eps, seed=seed * 100 + fold)
-                weight = float(n_cl)
                 for (k, lam), e in errs.items():
                     key = candidate_key(k, lam, step)
-                    closed[key] = closed.get(key, 0.0) + e * weight
-                search["closed_weight"] = weight
+                    closed[key] = closed.get(key, 0.0) + e * n_cl
             return {}
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
                      eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False)
         weight_sum += n_held
-        if model is not None:
-            closed_weight += search.get("closed_weight", 0.0)
+        closed_weight += n_cl
         logger.info("holdout fold %d/%d: %d held-out rows from %d episodes%s", f + 1, len(folds), n_held,
                     int(episodes[held].unique().numel()),
                     f"; dynamics model one-step error on them {model_errors[-1]:.3f}" if model is not None else "")
