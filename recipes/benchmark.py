@@ -151,6 +151,11 @@ def _custom_cells(args) -> list[dict] | None:
     return cells
 
 
+def _eval_episodes(args, task: str) -> int:
+    """Eval episodes per seed for a cell of ``task``: ``--maze-episodes`` for PointMaze, else ``--adroit-episodes``."""
+    return args.maze_episodes if task.startswith("pointmaze") else args.adroit_episodes
+
+
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
 _OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key")
 
@@ -160,12 +165,11 @@ def _jobs(args) -> list[dict]:
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
         for cell in _custom_cells(args) or _cells(grid, args.quick):
+            episodes = _eval_episodes(args, cell["task"])  # the ablations use --ablation-episodes instead
             if grid == "backbones":
-                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 jobs += _backbone_jobs(args, cell, episodes)
                 continue
             if grid == "select":  # one job per cell: its seeds are pooled for the choice of k, lambda and step
-                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 norm = args.input_norm or _base_cfg(args)["network"]["input_norm"]
                 # keys made before the input normalization joined them were all isotropic: those stay valid
                 criterion = getattr(args, "holdout_criterion", "action_error")
@@ -176,7 +180,6 @@ def _jobs(args) -> list[dict]:
                                  val_scheme=None if args.val_seeds == "shared" else args.val_seeds))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
-                episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
                 jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, label=norm,
                               overrides={"network.input_norm": norm}, input_norm=norm)
                          for norm in args.norms for seed in args.seeds]
@@ -189,7 +192,6 @@ def _jobs(args) -> list[dict]:
                                          overrides={k: v for k, v in over.items() if k != "method"},
                                          episodes=args.ablation_episodes))
                 continue
-            episodes = args.maze_episodes if cell["task"].startswith("pointmaze") else args.adroit_episodes
             if grid == "early_stop":  # one MLP-BC job per seed gives both the mlp_bc_es and mcnn_interp_es rows
                 jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, overrides={})
                          for seed in args.seeds]
@@ -1535,6 +1537,18 @@ def _prefix(rows: list[dict], n: int) -> list[dict]:
     return out
 
 
+def _episodes(rows: list[dict]) -> str:
+    """The eval episodes per seed of ``rows``: one count, or each seed's where they differ."""
+    counts = [len(r["normalized_per_episode"] or []) for r in rows]
+    return str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts))
+
+
+def _shared_mean_gap(a: list[float], b: list[float]) -> float:
+    """Mean of ``a - b`` over the eval episodes both hold (their first ``min(len(a), len(b))``)."""
+    n = min(len(a), len(b))
+    return float(np.mean(np.subtract(a[:n], b[:n])))
+
+
 def _best_rows(rows: list[dict]) -> list[dict]:
     return [{**r, **r["best"], "seed": r["seed"]} if r.get("best") else r for r in rows]
 
@@ -1752,6 +1766,19 @@ def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> lis
     return lines
 
 
+def _short_of_planned_episodes(cells: list[str], by: dict, methods: tuple[str, ...]) -> list[str]:
+    """Per cell, the methods with a row scored on fewer eval episodes than the runner plans by default
+    (``--adroit-episodes``, ``--maze-episodes``): rows kept from before a cell was rerun at more episodes."""
+    defaults = build_parser().parse_args([])
+    out = []
+    for c in cells:
+        n = _eval_episodes(defaults, json.loads(c)["task"])
+        few = [m for m in methods if any(len(r["normalized_per_episode"] or []) < n for r in by.get((c, m), []))]
+        if few:
+            out.append(f"{' '.join(_cell_name(json.loads(c)))}: {', '.join(few)} ({n} planned)")
+    return out
+
+
 def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                        mlp_rows: list[dict] | None = None,
                        methods: tuple[str, ...] = BACKBONE_GRID_METHODS) -> list[str]:
@@ -1771,6 +1798,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
         if any(have[(c, m)] < 3 for m in methods) and " ".join(_cell_name(json.loads(c))) not in not_run]
     if not_run:
         missing.append(f"not run at all: {', '.join(not_run)}")
+    short = _short_of_planned_episodes(planned, by, ("nn1", *methods))
     steps = {}
     for r in bb:
         if r["method"] != "nn1":
@@ -1784,7 +1812,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
              "searched z-scored), trained and evaluated on the CPU with 1 torch thread per job, `nice -n 5`, on the shared 2-core "
              "machine while other jobs ran (load average 7-10), so wall times are several times an idle machine's.", "",
              f"- Eval episodes: the first {sorted({r['episodes'] for r in bb})} seeds from {EVAL_SEED} (the same seeds "
-             f"as the other grids; the MLP rows below are cut to the same first episodes, so every row is paired). "
+             f"as the other grids; each row's count is in its `episodes` column, and the MLP rows below are cut to the "
+             f"largest count of their cell, so rows with the same count are paired episode by episode). "
              f"Validation: {sorted({r.get('val_episodes') for r in bb if r.get('val_episodes')})} episodes from "
              f"{VAL_SEED} per snapshot and per lambda candidate.",
              "- **Last** = the weights after the last step; **best** = the snapshot with the best validation score "
@@ -1804,14 +1833,16 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
              *_step_times(),
              f"- Versions: {_versions()}.",
              ("- Not yet run or partial: " + "; ".join(missing) + "." if missing else "- Every planned cell is complete."),
+             *(["- Fewer eval episodes per seed than planned: " + "; ".join(short) + "."] if short else []),
              "",
-             "| task | data | method | steps | last ± se | best ± se | per-seed last | per-seed best | success last/best "
-             "| w eval | eval w>0.01 | eval w>0.5 | median d eval | lambda last/best | ms/step |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| task | data | method | steps | episodes | last ± se | best ± se | per-seed last | per-seed best "
+             "| success last/best | w eval | eval w>0.01 | eval w>0.5 | median d eval | lambda last/best | ms/step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     stats = {}
     for c in cells:
         task, size = _cell_name(json.loads(c))
-        n_eval = min(r["episodes"] for r in bb if json.dumps(r["cell"], sort_keys=True) == c)
+        # the MLP rows are cut to the cell's largest count (a cell rerun at more episodes keeps older rows beside it)
+        n_eval = max(r["episodes"] for r in bb if json.dumps(r["cell"], sort_keys=True) == c)
         for m in ("nn1", *methods):
             rs = sorted(by.get((c, m), []), key=lambda r: r["seed"])
             if not rs:
@@ -1827,23 +1858,24 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 best_cell, per_best = f"{_fmt(b['mean'])} ± {_fmt(b['se'])}", ", ".join(_fmt(x) for x in b["per_seed"])
                 succ = f"{_fmt(100 * s['success'], 0)}% / {_fmt(100 * b['success'], 0)}%"
             lines.append(
-                f"| {task} | {size} | {BB_LABEL[m]}{trunk} | {rs[0]['steps']} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | "
+                f"| {task} | {size} | {BB_LABEL[m]}{trunk} | {rs[0]['steps']} | {_episodes(rs)} | "
+                f"{_fmt(s['mean'])} ± {_fmt(s['se'])} | "
                 f"{best_cell} | {', '.join(_fmt(x) for x in s['per_seed'])} | {per_best} | {succ} | "
                 f"{_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {lam} | "
                 f"{_fmt(_mean(rs, 'step_ms'), 0)} |")
         # MLP-BC reading the same input as the backbones above (norms/select grids), then the main grid's MLP rows;
-        # all cut to the same first eval episodes
+        # cut to the cell's largest eval count
         same = sorted((r for r in mlp_rows or [] if json.dumps(r["cell"], sort_keys=True) == c),
                       key=lambda r: r["seed"])
-        mlp = [(f"MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid, first {n_eval} episodes)", same)
+        mlp = [(f"MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid)", same)
                ] if same else []
-        mlp += [(f"{METHOD_LABEL[m]} (main grid, first {n_eval} episodes)",
+        mlp += [(f"{METHOD_LABEL[m]} (main grid)",
                  sorted(main_by.get((c, m), []), key=lambda r: r["seed"])) for m in ("mlp_bc", "mcnn", "mcnn_interp")]
         for label, rs in mlp:
             if rs:
                 s = _stats(_prefix(rs, n_eval))
                 lines.append(
-                    f"| {task} | {size} | {label} | {rs[0]['steps']} | "
+                    f"| {task} | {size} | {label} | {rs[0]['steps']} | {_episodes(_prefix(rs, n_eval))} | "
                     f"{_fmt(s['mean'])} ± {_fmt(s['se'])} | – | {', '.join(_fmt(x) for x in s['per_seed'])} | – | "
                     f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | "
                     f"{_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | – | – |")
@@ -1861,7 +1893,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 ra = {r["seed"]: pick(r) for r in stats[(c, a)][0]}
                 rb = {r["seed"]: pick(r) for r in stats[(c, bname)][0]}
                 seeds = sorted(set(ra) & set(rb))
-                diffs = [ra[s]["normalized_mean"] - rb[s]["normalized_mean"] for s in seeds]
+                # per seed on the episodes both rows hold (a rerun at more episodes may sit beside an older row)
+                diffs = [_shared_mean_gap(ra[s]["normalized_per_episode"], rb[s]["normalized_per_episode"]) for s in seeds]
                 d, se = _paired([ra[s] for s in seeds], [rb[s] for s in seeds])
                 ok = all(x >= -TOL for x in diffs)
                 low = all(max(ra[s]["normalized_mean"], rb[s]["normalized_mean"]) < 5.0 for s in seeds)
@@ -1878,13 +1911,21 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
             if (c, v) not in stats or not have_p:
                 lines.append(f"- {cname}: {BB_LABEL[v]} >= max({', '.join(BB_LABEL[p] for p in parents)}): not measured.")
                 continue
+            # every row is cut to the episodes all of them hold (a cell rerun at a larger count keeps older rows)
+            rows_of = {m: stats[(c, m)][0] for m in (v, *have_p)}
+            count = {m: [len(r["normalized_per_episode"] or []) for r in rs] for m, rs in rows_of.items()}
+            n_v = min(n for ns in count.values() for n in ns)
+            cut_v, cut = max(count[v]) > n_v, any(max(count[p]) > n_v for p in have_p)
             for which, idx in (("last", 1), ("best", 2)):
-                vs = stats[(c, v)][idx]["mean"]
-                ps = {p: stats[(c, p)][1 if p == "nn1" else idx]["mean"] for p in have_p}
+                picked = {m: rs if m == "nn1" or idx == 1 else _best_rows(rs) for m, rs in rows_of.items()}
+                vs = _stats(_prefix(picked[v], n_v))["mean"]
+                ps = {p: _stats(_prefix(picked[p], n_v))["mean"] for p in have_p}
                 top = max(ps, key=ps.get)
                 ok = vs >= ps[top] - TOL
                 lines.append(f"- {cname}, {which}: {BB_LABEL[v]} {_fmt(vs)} vs max({', '.join(f'{BB_LABEL[p]} {_fmt(x)}' for p, x in ps.items())}) "
                              f"= {_fmt(ps[top])}: **{'met' if ok else 'not met'}**"
+                             + (f" (every row on its first {n_v} eval episodes)" if cut_v
+                                else f" (the parents on the variant's first {n_v} eval episodes)" if cut else "")
                              + ("" if len(have_p) == len(parents) else f" (missing: {', '.join(p for p in parents if p not in have_p)})") + ".")
     return lines + [""]
 

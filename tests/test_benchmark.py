@@ -627,3 +627,68 @@ def test_a_backbone_row_records_how_its_evaluation_searched_the_memories(dataset
     assert row["eval_search_options"]["warmup_queries"] > 0
     assert benchmark._loo_search_note([(json.dumps(row["cell"], sort_keys=True), "diffusion_interp",
                                         [dict(row, n_train=100_000)])]) == []
+
+
+def test_a_backbone_cell_rerun_at_more_episodes_shows_each_rows_count_and_cuts_the_mlp_rows_to_the_largest():
+    """A cell whose rows were scored on 50 and on 100 eval episodes: each row says how many it holds, and the main
+    grid's MLP rows (100 episodes) are cut to the cell's largest count, not its smallest."""
+    cache = ROOT / "benchmarks" / "results"
+    bb = [json.loads(line) for line in (cache / "backbones_none_door10.jsonl").read_text().splitlines()]
+    fifty = [{**r, "episodes": 50, "normalized_per_episode": r["normalized_per_episode"][:50]}
+             for r in bb if r["method"] == "diffusion_bc"]
+    hundred = [{**r, "episodes": 100, "normalized_per_episode": r["normalized_per_episode"][:50] * 2}
+               for r in bb if r["method"] == "mcnn_diffusion"]
+    main = [r for r in map(json.loads, (cache / "grid.jsonl").read_text().splitlines())
+            if r.get("grid") == "main" and r["cell"] == fifty[0]["cell"] and r["method"] == "mlp_bc"]
+    assert len(main) == 3 and all(len(r["normalized_per_episode"]) == 100 for r in main)
+    lines = benchmark._backbones_section(fifty + hundred, main)
+    row = lambda label: next(x for x in lines if x.startswith(f"| door-expert | 10 demos | {label} |")).split(" | ")  # noqa: E731
+    assert row("Diffusion-BC (eps)")[4] == "50" and row("MCNN+Diffusion")[4] == "100"
+    mlp = row("MLP-BC (z-scored input) (main grid)")
+    want = np.mean([x for r in main for x in r["normalized_per_episode"][:100]])
+    assert mlp[4] == "100" and mlp[5] == f"{benchmark._fmt(float(want))} ± " + mlp[5].split(" ± ")[1]
+    assert benchmark._episodes([*fifty, hundred[0]]) == "50, 50, 50, 100"
+    # the runner plans 100 Adroit episodes: the report names the rows that hold fewer, and only those
+    assert "- Fewer eval episodes per seed than planned: door-expert 10 demos: diffusion_bc (100 planned)." in lines
+
+
+def test_backbone_targets_compare_rows_on_the_eval_episodes_both_hold():
+    """A row rerun at 100 episodes beside rows at 50: the targets use the first 50 episodes of the longer row, so
+    episodes 50-99 (here made absurdly high) never enter a comparison with the shorter row."""
+    cache = ROOT / "benchmarks" / "results"
+    rows = [json.loads(line) for name in ("backbones_none_door10.jsonl", "backbones_none_door10_rest.jsonl")
+            for line in (cache / name).read_text().splitlines()]
+    cut = lambda r: {**r, "episodes": 50, "normalized_per_episode": r["normalized_per_episode"][:50],  # noqa: E731
+                     "normalized_mean": float(np.mean(r["normalized_per_episode"][:50]))}
+    longer = lambda r: {**r, "episodes": 100, "normalized_per_episode": r["normalized_per_episode"][:50] + [1e3] * 50,  # noqa: E731
+                        "normalized_mean": float(np.mean(r["normalized_per_episode"][:50] + [1e3] * 50))}
+    base = [cut(r) for r in rows if r["method"] in ("diffusion_bc", "diffusion_bc_x0", "diffusion_interp")]
+    mcnn = [longer(r) for r in rows if r["method"] == "mcnn_diffusion"]
+    nn1 = longer(next(r for p in sorted(cache.glob("backbones*.jsonl")) for r in map(json.loads, p.read_text().splitlines())
+                      if r["method"] == "nn1" and r["cell"] == base[0]["cell"]))
+    targets = "\n".join(benchmark._backbones_section(base + mcnn + [nn1], [])).split("### Targets", 1)[1]
+    line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: MCNN+Diffusion"))
+    bc = {r["seed"]: r for r in base if r["method"] == "diffusion_bc"}
+    want = [np.mean(r["normalized_per_episode"][:50]) - bc[r["seed"]]["normalized_mean"] for r in sorted(mcnn, key=lambda r: r["seed"])]
+    assert all(f"seed {s}: {x:+.2f}" in line for s, x in enumerate(want)), line
+    line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: Diffusion variant"))
+    first50 = benchmark._fmt(float(np.mean(nn1["normalized_per_episode"][:50])))
+    assert f"1-NN {first50}" in line and line.endswith("(the parents on the variant's first 50 eval episodes).")
+
+
+def test_a_variant_rerun_at_more_episodes_than_its_parents_is_cut_to_theirs():
+    """The other way round: the variant holds 100 episodes (50-99 made absurdly high), its parents 50. The variant
+    is scored on its first 50, so the comparison never sees episodes the parents lack."""
+    cache = ROOT / "benchmarks" / "results"
+    rows = [json.loads(line) for name in ("backbones_none_door10.jsonl", "backbones_none_door10_rest.jsonl")
+            for line in (cache / name).read_text().splitlines()]
+    first = lambda r: r["normalized_per_episode"][:50]  # noqa: E731
+    parents = [{**r, "episodes": 50, "normalized_per_episode": first(r), "normalized_mean": float(np.mean(first(r)))}
+               for r in rows if r["method"] in ("diffusion_bc", "diffusion_bc_x0")]
+    variant = [{**r, "episodes": 100, "normalized_per_episode": first(r) + [1e3] * 50,
+                "normalized_mean": float(np.mean(first(r) + [1e3] * 50))} for r in rows if r["method"] == "diffusion_interp"]
+    targets = "\n".join(benchmark._backbones_section(parents + variant, [])).split("### Targets", 1)[1]
+    line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: Diffusion variant"))
+    want = benchmark._fmt(float(np.mean([x for r in variant for x in first(r)])))
+    assert line.startswith(f"- door-expert 10 demos, last: Diffusion variant (every point a memory) {want} vs")
+    assert line.endswith("(every row on its first 50 eval episodes) (missing: nn1)."), line
