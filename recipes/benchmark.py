@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import importlib.metadata as md
 import json
 import logging
@@ -151,9 +152,18 @@ def _custom_cells(args) -> list[dict] | None:
     return cells
 
 
+@functools.lru_cache(maxsize=None)
+def _task_family(task: str) -> str:
+    """The family of a project task or a local Minari id (its env, from the dataset's metadata)."""
+    from utils import task_spec
+
+    return task_spec(task).family
+
+
 def _eval_episodes(args, task: str) -> int:
-    """Eval episodes per seed for a cell of ``task``: ``--maze-episodes`` for PointMaze, else ``--adroit-episodes``."""
-    return args.maze_episodes if task.startswith("pointmaze") else args.adroit_episodes
+    """Eval episodes per seed for a cell of ``task``: ``--maze-episodes`` where its env is PointMaze (a project task
+    or any Minari id whose env spec names PointMaze), else ``--adroit-episodes``."""
+    return args.maze_episodes if _task_family(task) == "pointmaze" else args.adroit_episodes
 
 
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
@@ -1209,8 +1219,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small grid: 3 cells, 1 seed, 2000 steps, 10 episodes")
     p.add_argument("--steps", type=int, default=10_000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--adroit-episodes", type=int, default=100)
-    p.add_argument("--maze-episodes", type=int, default=50)
+    p.add_argument("--adroit-episodes", type=int, default=100,
+                   help="eval episodes per seed on every task whose env is not PointMaze")
+    p.add_argument("--maze-episodes", type=int, default=50,
+                   help="eval episodes per seed on tasks whose env is PointMaze (project tasks and Minari ids alike)")
     p.add_argument("--val-episodes", type=int, default=20,
                    help="validation episodes per candidate (select grid: per seed, pooled over the seeds)")
     p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
@@ -1772,7 +1784,11 @@ def _short_of_planned_episodes(cells: list[str], by: dict, methods: tuple[str, .
     defaults = build_parser().parse_args([])
     out = []
     for c in cells:
-        n = _eval_episodes(defaults, json.loads(c)["task"])
+        try:
+            n = _eval_episodes(defaults, json.loads(c)["task"])
+        except FileNotFoundError as e:  # a Minari id that is not local here: its planned count is unknown
+            log.warning("report: no planned eval count for %s (%s)", json.loads(c)["task"], e)
+            continue
         few = [m for m in methods if any(len(r["normalized_per_episode"] or []) < n for r in by.get((c, m), []))]
         if few:
             out.append(f"{' '.join(_cell_name(json.loads(c)))}: {', '.join(few)} ({n} planned)")

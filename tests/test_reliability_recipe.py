@@ -251,6 +251,17 @@ def test_a_minari_id_the_project_does_not_know_trains_and_evaluates(request, tmp
         assert np.isnan(final["normalized_mean"]) and final["success_rate"] == 0.0
 
 
+def test_the_benchmark_runner_plans_eval_episodes_by_the_env_of_any_minari_id(maze_id, flat_id):
+    """A PointMaze dataset under any id gets ``--maze-episodes``; other envs ``--adroit-episodes``; a missing id raises."""
+    sys.path.insert(0, str(RECIPE.parent))
+    import benchmark
+
+    args = benchmark.build_parser().parse_args(["--adroit-episodes", "7", "--maze-episodes", "3"])
+    assert [benchmark._eval_episodes(args, t) for t in (maze_id, "pointmaze-medium", flat_id, "door-human")] == [3, 3, 7, 7]
+    with pytest.raises(FileNotFoundError, match="user/none/missing-v0"):
+        benchmark._eval_episodes(args, "user/none/missing-v0")
+
+
 def test_a_minari_id_whose_env_is_unknown_or_does_not_match_the_data(flat_id, tmp_path):
     import minari
 

@@ -495,6 +495,20 @@ def check_finite_data(data: TensorDict, dataset_id: str, keys: tuple[str, ...] =
             )
 
 
+def task_spec(name: str, *, download: bool = False) -> TaskSpec:
+    """The :class:`TaskSpec` of a project task, or of a Minari id read from its metadata (no data loaded).
+
+    Raises ``FileNotFoundError`` (naming where it looked) for a Minari id that is not local and not downloaded.
+
+    Examples:
+        >>> task_spec("pointmaze-umaze").family
+        'pointmaze'
+    """
+    if name in TASKS:
+        return TASKS[name]
+    return _task_for_minari_id(name, load_minari_dataset(name, download=download))
+
+
 def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     """Loads (building it first if it is a project dataset that is not local yet) the training data.
 
