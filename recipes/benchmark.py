@@ -152,7 +152,7 @@ def _custom_cells(args) -> list[dict] | None:
     return cells
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _task_family(task: str) -> str:
     """The family of a project task or a local Minari id (its env, from the dataset's metadata)."""
     from utils import task_spec
