@@ -531,6 +531,13 @@ def _fmt(x, nd=1):
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
+def _fmt_lambda(x) -> str:
+    """A lambda as the docs write it: ``0.3``, ``10``, ``1e9`` (the backbone alone), ``–`` for none."""
+    if x is None:
+        return "–"
+    return f"{x:.0e}".replace("e+0", "e").replace("e+", "e") if x >= 1e6 else f"{x:g}"
+
+
 METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input)",
                 "mlp_bc_default": "MLP-BC (input {norm}: the recipe's default; `--grid norms`)",
                 "mcnn": "MCNN+MLP (paper setting)",
@@ -742,7 +749,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             s = _stats(rs)
             summary[(c, m)] = s
             seeds = ", ".join(_fmt(x) for x in s["per_seed"]) if len(s["per_seed"]) > 1 else "–"
-            lam = f" (lambda {', '.join(map(str, s['lamda']))})" if s["lamda"] else ""
+            lam = f" (lambda {', '.join(map(_fmt_lambda, s['lamda']))})" if s["lamda"] else ""
             lines.append(
                 f"| {task} | {size} | {METHOD_LABEL[m].format(norm=default_norm)}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
                 f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
@@ -1834,7 +1841,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
              f"{VAL_SEED} per snapshot and per lambda candidate.",
              "- **Last** = the weights after the last step; **best** = the snapshot with the best validation score "
              "(CORL's last and best). For the variants, lambda is chosen on the validation seeds from "
-             f"[{', '.join(f'{x:g}' for x in INTERP_LAMBDAS)}] (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the "
+             f"[{', '.join(map(_fmt_lambda, INTERP_LAMBDAS))}] (k = 1; lambda 0 = 1-NN, 1e9 = the backbone) around the "
              "last / the best network.",
              "- Step budgets used (steps, lr, batch, trunk): "
              + "; ".join(f"{k}: " + ", ".join(f"{s} steps lr {lr:g} batch {b}" + (f" trunk {tr}" if tr else "")
@@ -1865,7 +1872,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 continue
             s, b = _stats(rs), _stats(_best_rows(rs))
             stats[(c, m)] = (rs, s, b)
-            lam = (f"{', '.join(_fmt(r.get('lamda'), 1) for r in rs)} / {', '.join(_fmt(r.get('best_lamda'), 1) for r in rs)}"
+            lam = (f"{', '.join(_fmt_lambda(r.get('lamda')) for r in rs)} / {', '.join(_fmt_lambda(r.get('best_lamda')) for r in rs)}"
                    if m.endswith("_interp") else "")
             trunk = f" ({_trunk(rs[0])})" if _trunk(rs[0]) else ""
             if m == "nn1":

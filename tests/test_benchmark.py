@@ -692,3 +692,7 @@ def test_a_variant_rerun_at_more_episodes_than_its_parents_is_cut_to_theirs():
     want = benchmark._fmt(float(np.mean([x for r in variant for x in first(r)])))
     assert line.startswith(f"- door-expert 10 demos, last: Diffusion variant (every point a memory) {want} vs")
     assert line.endswith("(every row on its first 50 eval episodes) (missing: nn1)."), line
+
+
+def test_lambdas_print_as_the_docs_write_them():
+    assert [benchmark._fmt_lambda(x) for x in (0.0, 0.3, 1.0, 10.0, 1e9, None)] == ["0", "0.3", "1", "10", "1e9", "–"]
