@@ -832,6 +832,12 @@ SELECT_LABEL = {
 }
 
 
+def _shared_diffs(a: list[float], b: list[float]) -> list[float]:
+    """``a - b`` per eval episode over the episodes both hold (their first ``min(len(a), len(b))``)."""
+    n = min(len(a), len(b))
+    return [x - y for x, y in zip(a[:n], b[:n], strict=True)]
+
+
 def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
     """Mean and standard error of the per-episode difference a - b, paired by training seed and eval episode.
 
@@ -843,8 +849,7 @@ def _paired(a: list[dict], b: list[dict]) -> tuple[float, float]:
         other = bs.get(r["seed"], bs[next(iter(bs))] if len(bs) == 1 else None)
         if other is None:
             continue
-        n = min(len(other), len(r["normalized_per_episode"]))
-        diffs += [x - y for x, y in zip(r["normalized_per_episode"][:n], other[:n], strict=True)]
+        diffs += _shared_diffs(r["normalized_per_episode"], other)
     arr = np.asarray(diffs, dtype=float)
     if arr.size < 2:
         return math.nan, math.nan
@@ -1556,16 +1561,15 @@ def _prefix(rows: list[dict], n: int) -> list[dict]:
     return out
 
 
+def _n_eval(row: dict) -> int:
+    """The number of eval episodes ``row`` was scored on."""
+    return len(row["normalized_per_episode"] or [])
+
+
 def _episodes(rows: list[dict]) -> str:
     """The eval episodes per seed of ``rows``: one count, or each seed's where they differ."""
-    counts = [len(r["normalized_per_episode"] or []) for r in rows]
+    counts = [_n_eval(r) for r in rows]
     return str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts))
-
-
-def _shared_mean_gap(a: list[float], b: list[float]) -> float:
-    """Mean of ``a - b`` over the eval episodes both hold (their first ``min(len(a), len(b))``)."""
-    n = min(len(a), len(b))
-    return float(np.mean(np.subtract(a[:n], b[:n])))
 
 
 def _best_rows(rows: list[dict]) -> list[dict]:
@@ -1796,7 +1800,7 @@ def _short_of_planned_episodes(cells: list[str], by: dict, methods: tuple[str, .
         except FileNotFoundError as e:  # a Minari id that is not local here: its planned count is unknown
             log.warning("report: no planned eval count for %s (%s)", json.loads(c)["task"], e)
             continue
-        few = [m for m in methods if any(len(r["normalized_per_episode"] or []) < n for r in by.get((c, m), []))]
+        few = [m for m in methods if any(_n_eval(r) < n for r in by.get((c, m), []))]
         if few:
             out.append(f"{' '.join(_cell_name(json.loads(c)))}: {', '.join(few)} ({n} planned)")
     return out
@@ -1917,7 +1921,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 rb = {r["seed"]: pick(r) for r in stats[(c, bname)][0]}
                 seeds = sorted(set(ra) & set(rb))
                 # per seed on the episodes both rows hold (a rerun at more episodes may sit beside an older row)
-                diffs = [_shared_mean_gap(ra[s]["normalized_per_episode"], rb[s]["normalized_per_episode"]) for s in seeds]
+                diffs = [float(np.mean(_shared_diffs(ra[s]["normalized_per_episode"], rb[s]["normalized_per_episode"])))
+                         for s in seeds]
                 d, se = _paired([ra[s] for s in seeds], [rb[s] for s in seeds])
                 ok = all(x >= -TOL for x in diffs)
                 low = all(max(ra[s]["normalized_mean"], rb[s]["normalized_mean"]) < 5.0 for s in seeds)
@@ -1936,7 +1941,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 continue
             # every row is cut to the episodes all of them hold (a cell rerun at a larger count keeps older rows)
             rows_of = {m: stats[(c, m)][0] for m in (v, *have_p)}
-            count = {m: [len(r["normalized_per_episode"] or []) for r in rs] for m, rs in rows_of.items()}
+            count = {m: [_n_eval(r) for r in rs] for m, rs in rows_of.items()}
             n_v = min(n for ns in count.values() for n in ns)
             cut_v, cut = max(count[v]) > n_v, any(max(count[p]) > n_v for p in have_p)
             for which, idx in (("last", 1), ("best", 2)):
