@@ -535,7 +535,7 @@ def _fmt_lambda(x) -> str:
     """A lambda as the docs write it: ``0.3``, ``10``, ``1e9`` (the backbone alone), ``–`` for none."""
     if x is None:
         return "–"
-    return f"{x:.0e}".replace("e+0", "e").replace("e+", "e") if x >= 1e6 else f"{x:g}"
+    return f"{x:g}".replace("e+0", "e").replace("e+", "e")
 
 
 METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input)",
