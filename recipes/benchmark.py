@@ -202,9 +202,10 @@ def _jobs(args) -> list[dict]:
                                          overrides={k: v for k, v in over.items() if k != "method"},
                                          episodes=args.ablation_episodes))
                 continue
-            if grid == "early_stop":  # one MLP-BC job per seed gives both the mlp_bc_es and mcnn_interp_es rows
-                jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, overrides={})
-                         for seed in args.seeds]
+            if grid == "early_stop":  # one MLP-BC job per seed gives both the mlp_bc_es and mcnn_interp_es rows;
+                # the mcnn jobs give mcnn_es, the paper's fixed setting stopped on the same validation seeds
+                jobs += [dict(grid=grid, cell=cell, method=method, seed=seed, episodes=episodes, overrides={})
+                         for method in ("mlp_bc", "mcnn") for seed in args.seeds]
                 continue
             for method in ("nn1", "vinn"):
                 jobs.append(dict(grid=grid, cell=cell, method=method, seed=0, episodes=episodes, overrides={}))
@@ -429,8 +430,8 @@ def run_job(job: dict) -> list[dict]:
                 r, _ = utils.run_eval(policy, ds, job["val_episodes"], VAL_SEED, diagnostics=False)
                 score = utils.summarize(r)["normalized_mean"]
                 if score > best["score"]:
-                    best.update(score=score, step=step,
-                                state={k: v.detach().clone() for k, v in policy.state_dict().items()})
+                    # deepcopy: an MCNN actor's state holds its bank's extra state (a dict) beside the tensors
+                    best.update(score=score, step=step, state=copy.deepcopy(policy.state_dict()))
                 return {"normalized_mean": score}
         elif job["seed"] == 0 and job["grid"] == "main":  # learning curves, one seed
             def eval_fn(step):
@@ -777,7 +778,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
-        lines += _early_stop_section(es, summary)
+        lines += _early_stop_section(es, summary, by)
     curves = [r for r in main if r.get("history")]
     if curves:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
@@ -1077,7 +1078,7 @@ def _against_parents(cells, summary, method: str, bc: str = "mlp_bc") -> tuple[l
     return ok, above, missed
 
 
-def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
+def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = None) -> list[str]:
     """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``)."""
     by: dict = {}
     for r in es:
@@ -1137,6 +1138,56 @@ def _early_stop_section(es: list[dict], summary: dict) -> list[str]:
             lines.append(f"- Early stopping alone (MLP-BC, early-stopped − MLP-BC): mean {np.mean(diffs):+.1f} points over "
                          f"{len(bc)} cells ({', '.join(f'{d:+.1f}' for d in diffs)}).")
         lines.append("")
+    lines += _paper_mcnn_early_stop(cells, by, summary, main_by or {})
+    return lines
+
+
+def _paper_mcnn_early_stop(cells: list[str], by: dict, summary: dict, main_by: dict) -> list[str]:
+    """The paper's fixed setting (``mcnn``) early-stopped on the same validation seeds, against its last step."""
+    done = [c for c in cells if (c, "mcnn_es") in by]
+    if not done:
+        return []
+    missing = [" ".join(_cell_name(json.loads(c))) for c in cells if c not in done]
+    lines = ["### The paper's MCNN, early-stopped", "",
+             "The `mcnn` jobs of the same grid: the paper's fixed setting (10% neural-gas memories, lambda 10, L 1, hard",
+             "clip with the annealed beta, z-scored network input as in the official code), scored on the same",
+             "validation seeds every tenth of training, the best weights kept (`MCNN, early-stopped`). `MCNN` is the",
+             "main grid's last step. Differences are paired per training seed and eval episode (mean ± standard error).",
+             f"Cells done: {len(done)} of {len(cells)}" + (f"; not run yet: {', '.join(missing)}." if missing else "."),
+             "",
+             "| task | data | MCNN | MCNN, early-stopped (best steps) | MLP-BC, early-stopped | ES − last (MCNN) | "
+             "MCNN ES − MLP-BC ES | mean w on eval steps (last / ES) |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def cellfmt(c, m, extra=None):
+        st = summary.get((c, m))
+        if st is None:
+            return "–"
+        out = f"{_fmt(st['mean'])} ± {_fmt(st['se'])}"
+        if extra and st.get(extra):
+            out += f" ({', '.join(str(x) for x in st[extra])})"
+        return out
+
+    def diff(a, b):
+        if not a or not b:
+            return "–"
+        m, se = _paired(a, b)
+        return "–" if math.isnan(m) else f"{m:+.1f} ± {_fmt(se)}"
+
+    gains = []
+    for c in done:
+        t, sz = _cell_name(json.loads(c))
+        es_rows, last_rows = by[(c, "mcnn_es")], main_by.get((c, "mcnn"), [])
+        if last_rows:
+            gains.append(_paired(es_rows, last_rows)[0])
+        w_last = summary.get((c, "mcnn"), {}).get("w_eval")
+        w_es = summary.get((c, "mcnn_es"), {}).get("w_eval")
+        lines.append(f"| {t} | {sz} | {cellfmt(c, 'mcnn')} | {cellfmt(c, 'mcnn_es', 'best_step')} | "
+                     f"{cellfmt(c, 'mlp_bc_es')} | {diff(es_rows, last_rows)} | "
+                     f"{diff(es_rows, by.get((c, 'mlp_bc_es'), []))} | {_fmt(w_last, 3)} / {_fmt(w_es, 3)} |")
+    lines.append("")
+    if gains:
+        lines += [f"- Early stopping the paper's MCNN: mean {np.mean(gains):+.1f} points over {len(gains)} cells.", ""]
     return lines
 
 

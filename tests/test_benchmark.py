@@ -64,6 +64,42 @@ def test_early_stop_job_keeps_the_best_validation_weights(datasets_path):
     assert len(bc["normalized_per_episode"]) == len(interp["normalized_per_episode"]) == 2
 
 
+def test_early_stop_grid_stops_the_papers_mcnn_too(datasets_path):
+    """The early_stop grid runs the paper's mcnn beside MLP-BC; its job keeps the best validation weights."""
+    jobs = benchmark._jobs(benchmark.build_parser().parse_args(["--grid", "early_stop", "--seeds", "0", "1"]))
+    methods = {(json.dumps(j["cell"], sort_keys=True), j["method"], j["seed"]) for j in jobs}
+    assert {m for _, m, _ in methods} == {"mlp_bc", "mcnn"} and len(methods) == len(jobs)
+    assert {(c, s) for c, m, s in methods if m == "mcnn"} == {(c, s) for c, m, s in methods if m == "mlp_bc"}
+    job = dict(grid="early_stop", cell={"task": "door-human", "num_episodes": 3}, method="mcnn", seed=0,
+               episodes=2, overrides={}, steps=30, val_episodes=1, key="test", aliases=[(None, None)])
+    (row,) = benchmark.run_job(job)
+    assert row["method"] == "mcnn_es"
+    best = max(row["history"], key=lambda h: h["normalized_mean"])
+    assert row["best_step"] == best["step"] and row["best_validation"] == best["normalized_mean"]
+
+
+def test_paper_mcnn_early_stop_table_pairs_the_rows_by_seed_and_episode():
+    def row(method, seed, scores, grid="early_stop", **extra):
+        return {"grid": grid, "cell": {"task": "door-expert", "num_episodes": 10}, "method": method, "seed": seed,
+                "normalized_per_episode": scores, "normalized_mean": float(np.mean(scores)), "success_rate": 1.0,
+                "seconds": 1.0, "steps": 100, "w_eval_mean": 0.1, **extra}
+
+    es = [row("mcnn_es", 0, [10.0, 20.0], best_step=50), row("mcnn_es", 1, [30.0, 30.0], best_step=100),
+          row("mlp_bc_es", 0, [10.0, 10.0], best_step=10), row("mlp_bc_es", 1, [10.0, 10.0], best_step=20)]
+    main = [row("mcnn", 0, [0.0, 10.0], grid="main"), row("mcnn", 1, [30.0, 20.0], grid="main")]
+    _, main_by = benchmark._group(main)
+    summary = {k: benchmark._stats(v) for k, v in main_by.items()}
+    text = "\n".join(benchmark._early_stop_section(es, summary, main_by))
+    table = text.split("### The paper's MCNN, early-stopped", 1)[1]
+    line = next(x for x in table.splitlines() if x.startswith("| door-expert | 10 demos |"))
+    diffs = np.array([10.0, 10.0, 0.0, 10.0])  # ES - last, per (seed, episode)
+    assert f"| {diffs.mean():+.1f} ± {diffs.std(ddof=1) / 2:.1f} |" in line
+    vs_bc = np.array([0.0, 10.0, 20.0, 20.0])
+    assert f"| {vs_bc.mean():+.1f} ± {vs_bc.std(ddof=1) / 2:.1f} |" in line
+    assert "(50, 100)" in line and "Cells done: 1 of 1." in text
+    assert "Early stopping the paper's MCNN: mean +7.5 points over 1 cells." in text
+
+
 def _peer_bc():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import peer_bc

@@ -65,6 +65,24 @@ def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
             assert saved["w_eval_mean"] == 1.0 and saved["w_eval_gt_05"] == 1.0
 
 
+@pytest.mark.parametrize("method", ["mcnn_bet", pytest.param("mcnn_diffusion", marks=pytest.mark.slow)])
+def test_holdout_selection_of_a_backbone_scores_its_own_held_out_actions(datasets_path, tmp_path, method,
+                                                                          monkeypatch):
+    """select.mode=holdout stops a backbone at its lowest held-out action error (BeT reading the windows of the
+    held-out episodes), with no rollout but the final evaluation's; it used to fail with an AttributeError."""
+    cfg = _cfg(tmp_path, method, checkpoint={"interval": 0, "resume": False})
+    cfg["select"].update(mode="holdout", folds=3)
+    seeds = []
+    real = utils.run_eval
+    monkeypatch.setattr(utils, "run_eval", lambda p, ds, n, seed, **kw: (seeds.append(seed), real(p, ds, n, seed,
+                                                                                                    **kw))[1])
+    final = train.run(cfg)
+    sel = final["selection"]
+    errors = {int(k): v for k, v in sel["holdout_errors"].items()}
+    assert seeds == [1000] and set(errors) == {12, 24} and all(0 < v < 4 for v in errors.values())
+    assert sel["chosen"] == {"step": min(errors, key=errors.get)}
+
+
 def test_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone(datasets_path, tmp_path):
     cfg = _cfg(tmp_path, "bet_interp")
     ds = utils.make_dataset(cfg)

@@ -362,3 +362,76 @@ def test_input_norm_auto_scores_by_action_error_whatever_the_holdout_criterion(d
     resolved, record = utils.resolve_input_norm(ds, cfg, 0)
     assert seen == ["action_error"] * len(utils.AUTO_INPUT_NORMS)
     assert resolved["select"]["criterion"] == "closed_loop" and record["chosen"] in utils.AUTO_INPUT_NORMS
+
+
+# ----------------------------------------------------------------------------- the paper's MCNN and the backbones
+def test_policy_action_error_is_the_mse_of_the_policys_own_actions(datasets_path, tmp_path):
+    """In the env's [-1, 1] units: 0 for a policy that returns the data's actions, and the hand-computed value
+    for the MLP-BC network."""
+    from torchrl_mcnn import NearestNeighborActor
+
+    cfg = _cfg(tmp_path, method="mlp_bc")
+    ds = utils.make_dataset(cfg)
+    low, high = utils._action_bounds(ds)
+    rows = torch.arange(0, ds.obs.shape[0], 7)
+    assert utils.policy_action_error(NearestNeighborActor(ds.obs, ds.act), ds, rows, low, high) == 0.0
+    bc, _, _ = utils.make_policy("mlp_bc", ds, cfg, seed=0)
+    with torch.no_grad():
+        action = bc(TensorDict({"observation": ds.obs[rows]}, [rows.numel()]))["action"]
+    half = (high - low) / 2
+    expected = float((((action - ds.act[rows]) / half) ** 2).mean())
+    got = utils.policy_action_error(bc, ds, rows, low, high, batch=5)  # chunks of 5 rows give the same mean
+    assert got == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["rollout", "holdout"])
+def test_paper_mcnn_is_early_stopped_by_each_mode(datasets_path, tmp_path, mode, monkeypatch):
+    """method=mcnn (the paper's fixed setting) takes select.early_stop like MLP-BC: the best snapshot on
+    validation rollouts, or the lowest held-out action error of the MCNN policy itself, never the eval seeds."""
+    cfg = _cfg(tmp_path, method="mcnn")
+    cfg["select"]["mode"] = mode
+    seen_seeds = _spy_eval_seeds(monkeypatch)
+    final = train.run(cfg)
+    sel = final["selection"]
+    assert sel["select"] == mode and set(sel["chosen"]) == {"step"}
+    if mode == "holdout":
+        assert set(seen_seeds) == {1000}  # only the final evaluation ran a rollout
+        errors = {int(k): v for k, v in sel["holdout_errors"].items()}
+        assert set(errors) == {30, 60} and all(v > 0 for v in errors.values())
+        assert sel["chosen"]["step"] == min(errors, key=errors.get)
+    else:
+        assert set(seen_seeds) == {50_000, 1000} and seen_seeds[-1] == 1000
+        scores = {int(k): v for k, v in sel["validation_bc"].items()}
+        assert set(scores) == {30, 60}
+        assert sel["chosen"]["step"] == max(scores, key=lambda s: (scores[s], -s))
+
+
+def test_holdout_step_errors_train_the_folds_memories_on_their_own_episodes(datasets_path, tmp_path, monkeypatch):
+    """Each fold's MCNN memories come from its training episodes only, so no held-out state is a memory."""
+    cfg = _cfg(tmp_path, method="mcnn")
+    cfg["select"]["mode"] = "holdout"
+    ds = utils.make_dataset(cfg)
+    banks = []
+    real = utils.make_policy
+
+    def spy(method, sub, cfg, seed):
+        out = real(method, sub, cfg, seed=seed)
+        banks.append((sub, out[2]))
+        return out
+
+    monkeypatch.setattr(utils, "make_policy", spy)
+    monkeypatch.setattr(utils, "run_eval", lambda *a, **k: (_ for _ in ()).throw(AssertionError("a rollout ran")))
+    errors = utils.holdout_step_errors(ds, cfg, seed=0, method="mcnn")
+    assert set(errors) == {30, 60} and len(banks) == 2
+    for sub, bank in banks:
+        assert sub.obs.shape[0] < ds.obs.shape[0]
+        dist = torch.cdist(bank.memories()[0].double(), sub.obs.double()).min(-1).values
+        assert float(dist.max()) < 1e-5  # every memory is a point of the fold's own training episodes
+
+
+def test_holdout_of_a_policy_scored_as_it_stands_takes_the_action_error_only(tmp_path):
+    cfg = _cfg(tmp_path, method="mcnn")
+    cfg["select"].update(mode="holdout", criterion="closed_loop")
+    with pytest.raises(ValueError, match=r"select\.criterion' is 'closed_loop', but holdout selection of mcnn "
+                                         r"scores the policy's own held-out action error only"):
+        utils.validate_config(cfg)

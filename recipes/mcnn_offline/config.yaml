@@ -36,8 +36,10 @@ interp:                   # mcnn_interp, the variant: the MLP-BC network + every
   lambdas: [0.0, 0.3, 1.0, 3.0, 10.0, 1.0e+9]   # 0: the memories alone (1-NN / VINN); 1e9: the network alone
   temperature: 1.0        # the k-NN kernel softmax(-d / T) (VINN: 1)
 
-select:                   # how mlp_bc / mlp_bc_oversample / mcnn_interp choose the stopping step (and k, lambda)
+select:                   # how every trained method chooses its stopping step (and mcnn_interp k, lambda; the
+                          # *_interp backbones lambda, on rollouts only)
   mode: rollout           # rollout: validation episodes in the simulator | holdout: held-out demo episodes, no simulator
+                          # (mcnn and the backbones: the policy's own held-out action error)
   early_stop: true        # keep the best snapshot (every `interval` steps) instead of the last step
   interval: 1000
   val_episodes: 10        # rollout: episodes per candidate, seeds val_seed, val_seed+1, ... (disjoint from eval.seed)

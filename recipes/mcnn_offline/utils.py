@@ -163,6 +163,12 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
                     raise ValueError(f"Config key 'select.model_max_error' must be a positive number (the largest "
                                      f"held-out one-step error at which select.criterion=auto trusts the dynamics "
                                      f"model), got {bar!r}.")
+        if (mode == "holdout" and method not in MLP_NETWORK_METHODS
+                and cfg["select"].get("criterion", "action_error") != "action_error"):
+            raise ValueError(f"Config key 'select.criterion' is {cfg['select']['criterion']!r}, but holdout selection "
+                             f"of {method} scores the policy's own held-out action error only: pass "
+                             f"select.criterion=action_error (the closed-loop criteria run variant candidates "
+                             f"around an MLP-BC network: {', '.join(MLP_NETWORK_METHODS)}).")
         if method in INTERP_BACKBONE_METHODS and mode != "rollout":
             raise ValueError(f"Config key 'select.mode' is {mode!r}, but {method} chooses lambda on validation "
                              f"rollouts only: pass select.mode=rollout.")
@@ -1069,7 +1075,10 @@ def summarize(result: EvalResult) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- the variant and model selection
-SELECTED_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp", *BACKBONE_METHODS)  # stopping step selectable
+SELECTED_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp", "mcnn", *BACKBONE_METHODS)  # stopping step selectable
+#: methods whose holdout selection scores variant candidates built around their MLP-BC network (:func:`holdout_table`);
+#: every other method of :data:`SELECTED_METHODS` is scored as it stands, its own actions (:func:`holdout_step_errors`)
+MLP_NETWORK_METHODS = ("mlp_bc", "mlp_bc_oversample", "mcnn_interp")
 VARIANT_METHODS = ("mcnn_interp", *INTERP_BACKBONE_METHODS)  # methods whose lambda (and k) is selected
 NETWORK_ONLY = 1e9  # a lambda at which w = 0 except exactly at a memory: the network alone
 
@@ -1364,6 +1373,81 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     return tables[used]
 
 
+def policy_action_error(policy, ds: Dataset, rows: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
+                        batch: int = 4096) -> float:
+    """The mean squared error of ``policy``'s own actions on the rows ``rows`` of ``ds``, in normalized units.
+
+    Actions are compared in the env's ``[-1, 1]`` units (``(a - mid) / half``), as :func:`holdout_table`'s
+    variant errors are. The policy runs as evaluation runs it (deterministic exploration, its noise generator
+    reseeded); a BeT policy reads each row's observation window inside its episode, left-padded with the
+    episode's first observation as ``CatFrames`` pads it at evaluation.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    mid, half = (high + low) / 2, (high - low) / 2
+    windows = None
+    if _is_bet(policy):
+        from torchrl_mcnn.data.windows import EpisodeWindows
+
+        windows = EpisodeWindows(ds.data.select("observation", "action", "episode"), policy.window)
+    reseed_policy(policy)
+    total = 0.0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for chunk in rows.split(batch):
+            if windows is not None:
+                td = windows[chunk]
+            else:
+                td = TensorDict({"observation": ds.obs[chunk]}, [chunk.numel()])
+            action = policy(td).get("action").to(mid.dtype)
+            target = ds.act[chunk].to(mid.dtype)
+            total += float((((action - target) / half) ** 2).mean(-1).sum())
+    return total / max(int(rows.numel()), 1)
+
+
+def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: str, progress: bool = False,
+                        info: dict | None = None) -> dict[int, float]:
+    """Held-out action error of ``method``'s policy at every ``select.interval`` step (lower is better).
+
+    The holdout selection of a method scored as it stands (``mcnn``, the backbones; not those of
+    :data:`MLP_NETWORK_METHODS`): for each leave-episodes-out fold the policy of ``method`` (its memories, if it
+    has any, built from the fold's training episodes only) is trained on the other episodes with the real run's
+    settings, and at each snapshot step its own actions are scored on the held-out states
+    (:func:`policy_action_error`; at most ``select.holdout_max_rows`` rows per fold, a seeded sample). The folds
+    are averaged weighted by held-out rows. No rollout is run and no evaluation or validation seed is read.
+    """
+    from torchrl_mcnn.selection import leave_episodes_out
+
+    sel = cfg["select"]
+    episodes = ds.data["episode"]
+    low, high = _action_bounds(ds)
+    total: dict[int, float] = {}
+    weight_sum = 0
+    for f, (train, held) in enumerate(leave_episodes_out(episodes, int(sel["folds"]), seed=seed)):
+        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+        policy, loss, bank = make_policy(method, sub, cfg, seed=seed * 100 + f)
+        rb = make_replay_buffer(sub, cfg, method, bank=bank, seed=seed)
+        rows = held.nonzero().squeeze(-1)
+        cap = sel.get("holdout_max_rows")
+        if cap is not None and rows.numel() > int(cap):  # a seeded uniform sample, as holdout_table takes
+            pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
+            rows = rows[pick.sort().values]
+        n_held = int(rows.numel())
+
+        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held) -> dict:
+            total[step] = total.get(step, 0.0) + policy_action_error(policy, ds, rows, low, high) * n_held
+            return {}
+
+        train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
+                     eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False,
+                     **backbone_optimizer(cfg, method))
+        weight_sum += n_held
+        logger.info("holdout fold %d/%d (%s): %d held-out rows from %d episodes", f + 1, int(sel["folds"]), method,
+                    n_held, int(episodes[held].unique().numel()))
+    if info is not None:
+        info["criterion"] = "action_error"
+    return {step: v / weight_sum for step, v in sorted(total.items())}
+
+
 def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any], seed: int,
                   snapshots: Snapshots, val_scores: Mapping[int, float]) -> tuple[Any, dict[str, Any]]:
     """After training: the stopping step (``select.early_stop``) and, for ``mcnn_interp``, ``k`` and ``lambda``.
@@ -1381,7 +1465,17 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     last = int(cfg["optim"]["steps"])
     info: dict[str, Any] = {"select": mode}
     early = bool(sel["early_stop"]) and bool(steps)
-    if mode == "holdout":
+    if mode == "holdout" and method not in MLP_NETWORK_METHODS:  # the policy scored as it stands
+        errors = holdout_step_errors(ds, cfg, seed, method, info=info)
+        info["holdout_errors"] = {str(st): e for st, e in errors.items()}
+        grid = steps if early else [last]
+        missing = [st for st in grid if st not in errors]
+        if missing:  # the folds score at every select.interval step and the last, as the snapshots are taken
+            raise RuntimeError(f"Holdout selection of {method}: no held-out error at snapshot steps {missing} "
+                               f"(scored: {sorted(errors)}); snapshots in {str(snapshots.folder)!r} come from another "
+                               "run: pass checkpoint.resume=false or a new run_dir=...")
+        chosen = {"step": choose_candidate({st: errors[st] for st in grid}, higher_is_better=False)}
+    elif mode == "holdout":
         table = holdout_table(ds, cfg, seed, method=method, info=info)
         info["holdout_errors"] = table
         grid = steps if early else [last]
