@@ -401,7 +401,7 @@ def test_paper_mcnn_is_early_stopped_by_each_mode(datasets_path, tmp_path, mode,
         assert sel["chosen"]["step"] == min(errors, key=errors.get)
     else:
         assert set(seen_seeds) == {50_000, 1000} and seen_seeds[-1] == 1000
-        scores = {int(k): v for k, v in sel["validation_bc"].items()}
+        scores = {int(k): v for k, v in sel["validation_snapshots"].items()}
         assert set(scores) == {30, 60}
         assert sel["chosen"]["step"] == max(scores, key=lambda s: (scores[s], -s))
 

@@ -1453,9 +1453,11 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     """After training: the stopping step (``select.early_stop``) and, for ``mcnn_interp``, ``k`` and ``lambda``.
 
     ``select.mode`` says from what: ``"rollout"``, validation episodes in the simulator (seeds
-    ``select.val_seed + i``, disjoint from ``eval.seed``; ``val_scores`` holds the MLP-BC network's score
-    at each snapshot step); ``"holdout"``, held-out demonstration episodes (:func:`holdout_table`), no
-    simulator at all. Returns the policy to evaluate and what was chosen (with the evidence).
+    ``select.val_seed + i``, disjoint from ``eval.seed``; ``val_scores`` holds the trained policy's score
+    at each snapshot step, for ``mcnn_interp`` its MLP-BC network's); ``"holdout"``, held-out demonstration
+    episodes, no simulator at all (:func:`holdout_table` for :data:`MLP_NETWORK_METHODS`, the policy's own
+    held-out action error, :func:`holdout_step_errors`, for the others). Returns the policy to evaluate and
+    what was chosen (with the evidence).
     """
     from torchrl_mcnn.selection import choose_candidate
 
@@ -1495,7 +1497,8 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
             )
         chosen = {"step": choose_candidate({st: val_scores[st] for st in steps}, higher_is_better=True)
                   if early else last}
-        info["validation_bc"] = {str(k): v for k, v in val_scores.items()}
+        # the trained policy's validation score at each snapshot step (mcnn_interp: its network alone)
+        info["validation_snapshots"] = {str(k): v for k, v in val_scores.items()}
     else:
         raise ValueError(f"Unknown select.mode {mode!r}; use one of {SELECTION_MODES}.")
     if chosen["step"] in steps:
