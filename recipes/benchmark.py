@@ -1078,6 +1078,17 @@ def _against_parents(cells, summary, method: str, bc: str = "mlp_bc") -> tuple[l
     return ok, above, missed
 
 
+def _summary_cell(summary: dict, c: str, m: str, extra: str | None = None) -> str:
+    """``mean ± se`` of ``(cell, method)`` in ``summary`` (``–`` when absent), with its ``extra`` list in brackets."""
+    st = summary.get((c, m))
+    if st is None:
+        return "–"
+    out = f"{_fmt(st['mean'])} ± {_fmt(st['se'])}"
+    if extra and st.get(extra):
+        out += f" ({', '.join(str(x) for x in st[extra])})"
+    return out
+
+
 def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = None) -> list[str]:
     """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``)."""
     by: dict = {}
@@ -1099,14 +1110,7 @@ def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = No
              "| task | data | 1-NN | VINN | MLP-BC | MLP-BC, early-stopped (best steps) | MCNN-interp | MCNN-interp, early-stopped (lambda) | success |",
              "|---|---|---|---|---|---|---|---|---|"]
 
-    def cellfmt(c, m, extra=None):
-        s = summary.get((c, m))
-        if s is None:
-            return "–"
-        out = f"{_fmt(s['mean'])} ± {_fmt(s['se'])}"
-        if extra and s.get(extra):
-            out += f" ({', '.join(str(x) for x in s[extra])})"
-        return out
+    cellfmt = functools.partial(_summary_cell, summary)
 
     for c in cells:
         t, sz = _cell_name(json.loads(c))
@@ -1159,14 +1163,7 @@ def _paper_mcnn_early_stop(cells: list[str], by: dict, summary: dict, main_by: d
              "MCNN ES − MLP-BC ES | mean w on eval steps (last / ES) |",
              "|---|---|---|---|---|---|---|---|"]
 
-    def cellfmt(c, m, extra=None):
-        st = summary.get((c, m))
-        if st is None:
-            return "–"
-        out = f"{_fmt(st['mean'])} ± {_fmt(st['se'])}"
-        if extra and st.get(extra):
-            out += f" ({', '.join(str(x) for x in st[extra])})"
-        return out
+    cellfmt = functools.partial(_summary_cell, summary)
 
     def diff(a, b):
         if not a or not b:
