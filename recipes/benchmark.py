@@ -1156,12 +1156,15 @@ def _paper_mcnn_early_stop(cells: list[str], by: dict, summary: dict, main_by: d
              "The `mcnn` jobs of the same grid: the paper's fixed setting (10% neural-gas memories, lambda 10, L 1, hard",
              "clip with the annealed beta, z-scored network input as in the official code), scored on the same",
              "validation seeds every tenth of training, the best weights kept (`MCNN, early-stopped`). `MCNN` is the",
-             "main grid's last step. Differences are paired per training seed and eval episode (mean ± standard error).",
+             "main grid's last step. `MLP-BC (z-scored), early-stopped` is this grid's MLP-BC row, made before",
+             "`network.input_norm` existed (z-scored input, as the main grid's MLP-BC); the unscaled, early-stopped",
+             "MLP-BC is the select grid's `MLP-BC, early-stopped (rollout)`. Differences are paired per training seed",
+             "and eval episode (mean ± standard error).",
              f"Cells done: {len(done)} of {len(cells)}" + (f"; not run yet: {', '.join(missing)}." if missing else "."),
              "",
-             "| task | data | MCNN | MCNN, early-stopped (best steps) | MLP-BC, early-stopped | ES − last (MCNN) | "
-             "MCNN ES − MLP-BC ES | mean w on eval steps (last / ES) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| task | data | MCNN | MCNN, early-stopped (best steps) | MLP-BC (z-scored), early-stopped | ES − last (MCNN) | "
+             "MCNN ES − MLP-BC ES | mean w on eval steps (last / ES) | median d on eval steps (last / ES) |",
+             "|---|---|---|---|---|---|---|---|---|"]
 
     cellfmt = functools.partial(_summary_cell, summary)
 
@@ -1177,11 +1180,13 @@ def _paper_mcnn_early_stop(cells: list[str], by: dict, summary: dict, main_by: d
         es_rows, last_rows = by[(c, "mcnn_es")], main_by.get((c, "mcnn"), [])
         if last_rows:
             gains.append(_paired(es_rows, last_rows)[0])
-        w_last = summary.get((c, "mcnn"), {}).get("w_eval")
-        w_es = summary.get((c, "mcnn_es"), {}).get("w_eval")
+        w = [summary.get((c, m), {}).get("w_eval") for m in ("mcnn", "mcnn_es")]
+        d = [summary.get((c, m), {}).get("d_med") for m in ("mcnn", "mcnn_es")]
         lines.append(f"| {t} | {sz} | {cellfmt(c, 'mcnn')} | {cellfmt(c, 'mcnn_es', 'best_step')} | "
                      f"{cellfmt(c, 'mlp_bc_es')} | {diff(es_rows, last_rows)} | "
-                     f"{diff(es_rows, by.get((c, 'mlp_bc_es'), []))} | {_fmt(w_last, 3)} / {_fmt(w_es, 3)} |")
+                     f"{diff(es_rows, by.get((c, 'mlp_bc_es'), []))} | "
+                     + " / ".join("–" if x is None or math.isnan(x) else f"{x:.1e}" for x in w) + " | "
+                     + " / ".join(_fmt(x, 2) for x in d) + " |")
     lines.append("")
     if gains:
         lines += [f"- Early stopping the paper's MCNN: mean {np.mean(gains):+.1f} points over {len(gains)} cells.", ""]
