@@ -83,6 +83,19 @@ def test_holdout_selection_of_a_backbone_scores_its_own_held_out_actions(dataset
     assert sel["chosen"] == {"step": min(errors, key=errors.get)}
 
 
+def test_held_out_action_error_of_bet_runs_it_in_eval_mode(datasets_path, tmp_path):
+    """No dropout in the score: two calls on a BeT left in training mode agree, and the mode is put back."""
+    cfg = _cfg(tmp_path, "bet")
+    cfg["backbone"]["dropout"] = 0.5
+    ds = utils.make_dataset(cfg)
+    bet, _, _ = utils.make_policy("bet", ds, cfg, seed=0)
+    low, high = utils._action_bounds(ds)
+    rows = torch.arange(0, ds.obs.shape[0], 5)
+    bet.train()
+    first = utils.policy_action_error(bet, ds, rows, low, high)
+    assert utils.policy_action_error(bet, ds, rows, low, high) == first and bet.training
+
+
 def test_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone(datasets_path, tmp_path):
     cfg = _cfg(tmp_path, "bet_interp")
     ds = utils.make_dataset(cfg)

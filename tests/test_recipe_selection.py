@@ -380,8 +380,10 @@ def test_policy_action_error_is_the_mse_of_the_policys_own_actions(datasets_path
         action = bc(TensorDict({"observation": ds.obs[rows]}, [rows.numel()]))["action"]
     half = (high - low) / 2
     expected = float((((action - ds.act[rows]) / half) ** 2).mean())
+    bc.train()
     got = utils.policy_action_error(bc, ds, rows, low, high, batch=5)  # chunks of 5 rows give the same mean
     assert got == pytest.approx(expected, rel=1e-5)
+    assert bc.training  # scored in eval mode, then put back as it was
 
 
 @pytest.mark.parametrize("mode", ["rollout", "holdout"])

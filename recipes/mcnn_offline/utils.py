@@ -1391,16 +1391,21 @@ def policy_action_error(policy, ds: Dataset, rows: torch.Tensor, low: torch.Tens
 
         windows = EpisodeWindows(ds.data.select("observation", "action", "episode"), policy.window)
     reseed_policy(policy)
+    was_training = policy.training
+    policy.eval()  # as evaluate() runs it: no dropout (BeT's trunk), no training-time behaviour
     total = 0.0
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for chunk in rows.split(batch):
-            if windows is not None:
-                td = windows[chunk]
-            else:
-                td = TensorDict({"observation": ds.obs[chunk]}, [chunk.numel()])
-            action = policy(td).get("action").to(mid.dtype)
-            target = ds.act[chunk].to(mid.dtype)
-            total += float((((action - target) / half) ** 2).mean(-1).sum())
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for chunk in rows.split(batch):
+                if windows is not None:
+                    td = windows[chunk]
+                else:
+                    td = TensorDict({"observation": ds.obs[chunk]}, [chunk.numel()])
+                action = policy(td).get("action").to(mid.dtype)
+                target = ds.act[chunk].to(mid.dtype)
+                total += float((((action - target) / half) ** 2).mean(-1).sum())
+    finally:
+        policy.train(was_training)
     return total / max(int(rows.numel()), 1)
 
 
