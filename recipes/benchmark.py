@@ -25,7 +25,8 @@ last and the best-on-validation score of each; its rows go to ``benchmarks/resul
 
 The ``early_stop`` grid trains MLP-BC again on the Adroit cells, scoring it on the validation
 seeds every tenth of training and keeping the best weights (``mlp_bc_es``); the variant built on
-that network, with lambda chosen on the same validation seeds, is ``mcnn_interp_es``.
+that network, with lambda chosen on the same validation seeds, is ``mcnn_interp_es``. The paper's
+``mcnn`` is trained and stopped the same way beside it (``mcnn_es``).
 
 The ``norms`` grid (``--grid norms --norms none``) trains MLP-BC on the select grid's cells with each input
 normalization named (last step, eval seeds), so that the select grid's targets compare the variant with MLP-BC
