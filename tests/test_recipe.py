@@ -39,7 +39,9 @@ def test_recipe_runs_end_to_end(datasets_path, tmp_path, method):
     assert saved["episodes"] == 2 and saved["seeds"] == [1000, 1001]
     assert saved["normalized_mean"] == pytest.approx(final["normalized_mean"])
     if method == "mcnn":
-        assert len(saved["history"]) == 2 and 0 < saved["w_train_mean"] <= 1
+        # two evaluations (eval.interval 30); the early stopping's snapshot at step 60 is scored on validation seeds
+        assert [h["step"] for h in saved["history"] if "score" in h] == [30, 60] and 0 < saved["w_train_mean"] <= 1
+        assert saved["selection"]["chosen"] == {"step": 60}
         assert {"w_eval_mean", "w_eval_gt_001", "w_eval_gt_05", "d_eval_median"} <= set(saved)
         assert list((tmp_path / "run").rglob("*.csv"))  # the CSV logger wrote scalars
 

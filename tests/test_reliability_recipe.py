@@ -103,6 +103,7 @@ def _cfg(tmp_path, task, **over):
     cfg["eval"].update(interval=0, episodes=1, final_episodes=1)
     cfg["checkpoint"]["interval"] = 10
     cfg["logger"]["backend"] = ""
+    cfg["select"]["early_stop"] = False  # the fixed-step path; early stopping's resume has its own tests
     for key, value in over.items():
         *parents, leaf = key.split(".")
         node = cfg
@@ -322,6 +323,20 @@ def test_a_changed_config_starts_over_with_resume_false(maze_task, base_run, tmp
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["step"] == 5 and state["config"]["optim"]["lr"] == 1e-3
     assert json.loads((run_dir / "config.json").read_text())["optim"]["lr"] == 1e-3
+
+
+def test_a_fresh_start_in_a_used_run_dir_chooses_only_among_its_own_snapshots(maze_task, tmp_path):
+    """checkpoint.resume=false (or no checkpoint) trains from step 0: the earlier run's snapshots are removed, so
+    the early stopping neither fails on them nor picks one; other files in the folder stay."""
+    run_dir = tmp_path / "run"
+    over = {"select.early_stop": True, "select.interval": 10, "select.val_episodes": 1}
+    train.run(_cfg(tmp_path, maze_task, **over, **{"optim.steps": 30}))
+    assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["step10.pt", "step20.pt", "step30.pt"]
+    (run_dir / "snapshots" / "notes.txt").write_text("mine")
+    final = train.run(_cfg(tmp_path, maze_task, **over, **{"optim.steps": 15, "checkpoint.resume": False}))
+    assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["notes.txt", "step10.pt", "step15.pt"]
+    assert set(final["selection"]["validation_snapshots"]) == {"10", "15"}
+    assert final["selection"]["chosen"]["step"] in (10, 15)
 
 
 # ----------------------------------------------------------------------------- 5. a second Ctrl-C

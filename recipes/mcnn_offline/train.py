@@ -63,6 +63,8 @@ def run(cfg) -> dict:
         cfg["select"]["early_stop"] or cfg["method"] in utils.VARIANT_METHODS
     )
     snapshots = utils.Snapshots(run_dir / "snapshots") if selecting else None
+    if snapshots is not None and not (cfg["checkpoint"]["resume"] and (run_dir / "checkpoint.pt").exists()):
+        snapshots.clear()  # training starts from step 0: an earlier run's snapshots in run_dir are not candidates
     sel_interval, eval_interval = int(cfg["select"]["interval"]), int(cfg["eval"]["interval"])
     rollout_es = selecting and cfg["select"]["mode"] == "rollout" and cfg["select"]["early_stop"]
 

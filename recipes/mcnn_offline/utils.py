@@ -1139,6 +1139,17 @@ class Snapshots:
         torch.save(state, tmp)
         os.replace(tmp, self.folder / f"step{step}.pt")
 
+    def clear(self) -> None:
+        """Forget every snapshot: a run that starts from step 0 must not choose among an earlier run's.
+
+        On disk only this class's own files (``step<N>.pt`` and ``.tmp``) inside ``folder`` are deleted.
+        """
+        self._memory.clear()
+        if self.folder is not None and self.folder.is_dir():
+            for p in self.folder.iterdir():
+                if p.is_file() and re.fullmatch(r"step\d+\.(pt|tmp)", p.name):
+                    p.unlink()
+
     def steps(self) -> list[int]:
         if self.folder is None:
             return sorted(self._memory)
