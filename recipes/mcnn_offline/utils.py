@@ -1265,6 +1265,29 @@ def _with_input_norm(cfg: Mapping[str, Any], norm: str) -> dict:
     return out
 
 
+def _holdout_folds(ds: Dataset, cfg: Mapping[str, Any], seed: int):
+    """The leave-episodes-out folds of the holdout selection: ``(fold, num_folds, train, held, sub, rows)`` each.
+
+    ``sub`` is the dataset of the fold's training episodes; ``rows`` its held-out row indices, a seeded uniform
+    sample of ``select.holdout_max_rows`` of them when there are more (the exact search of every held-out row
+    among the other folds' points is quadratic in the data: hours at 1M transitions; the mean error is estimated
+    from that many rows instead).
+    """
+    from torchrl_mcnn.selection import leave_episodes_out
+
+    sel = cfg["select"]
+    episodes = ds.data["episode"]
+    cap = sel.get("holdout_max_rows")
+    folds = leave_episodes_out(episodes, int(sel["folds"]), seed=seed)  # fewer when there are fewer episodes
+    for f, (train, held) in enumerate(folds):
+        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+        rows = held.nonzero().squeeze(-1)
+        if cap is not None and rows.numel() > int(cap):
+            pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
+            rows = rows[pick.sort().values]
+        yield f, len(folds), train, held, sub, rows
+
+
 def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool = False,
                   method: str = "mlp_bc", metric: str = "mse", info: dict | None = None) -> dict[str, float]:
     """Held-out error of every (k, lambda, step) candidate, from leave-episodes-out folds (lower is better).
@@ -1291,7 +1314,6 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     from torchrl_mcnn.modules.dynamics import fit_dynamics_model, one_step_error
     from torchrl_mcnn.selection import (
         closed_loop_errors,
-        leave_episodes_out,
         nearest_memories,
         variant_action_errors,
     )
@@ -1304,23 +1326,14 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     closed_weight = 0.0
     model_errors: list[float] = []
     episodes = ds.data["episode"]
-    folds = leave_episodes_out(episodes, int(sel["folds"]), seed=seed)
     ks = sorted({k for k, _ in variant_candidates(cfg)})
     lambdas = list(dict.fromkeys(lam for _, lam in variant_candidates(cfg)))
     total: dict[str, float] = {}
     weight_sum = 0
-    for f, (train, held) in enumerate(folds):
-        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+    for f, num_folds, train, held, sub, rows in _holdout_folds(ds, cfg, seed):
         policy, loss, _ = make_policy(method, sub, cfg, seed=seed * 100 + f)
         rb = make_replay_buffer(sub, cfg, method, seed=seed)
-        held_rows = rows = held.nonzero().squeeze(-1)
-        cap = sel.get("holdout_max_rows")
-        if cap is not None and rows.numel() > int(cap):
-            # a uniform sample of the held-out rows (seeded): the exact search of every held-out row among the
-            # other folds' points is quadratic in the data (hours at 1M transitions); the mean error is estimated
-            # from `cap` rows instead
-            pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
-            rows = rows[pick.sort().values]
+        held_rows = held.nonzero().squeeze(-1)
         held_obs, held_act = ds.obs[rows], ds.act[rows]
         n_held = int(rows.numel())
         search: dict = {}
@@ -1364,7 +1377,7 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
                      eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False)
         weight_sum += n_held
         closed_weight += n_cl
-        logger.info("holdout fold %d/%d: %d held-out rows from %d episodes%s", f + 1, len(folds), n_held,
+        logger.info("holdout fold %d/%d: %d held-out rows from %d episodes%s", f + 1, num_folds, n_held,
                     int(episodes[held].unique().numel()),
                     f"; dynamics model one-step error on them {model_errors[-1]:.3f}" if model is not None else "")
     used = criterion
@@ -1384,23 +1397,30 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
     return tables[used]
 
 
+def _episode_windows(ds: Dataset, window: int):
+    """The observation window ending at every row of ``ds``, inside its episode (what a BeT reads)."""
+    from torchrl_mcnn.data.windows import EpisodeWindows
+
+    return EpisodeWindows(ds.data.select("observation", "action", "episode"), window)
+
+
 def policy_action_error(policy, ds: Dataset, rows: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
-                        batch: int = 4096) -> float:
+                        batch: int = 4096, windows=None) -> float:
     """The mean squared error of ``policy``'s own actions on the rows ``rows`` of ``ds``, in normalized units.
 
     Actions are compared in the env's ``[-1, 1]`` units (``(a - mid) / half``), as :func:`holdout_table`'s
     variant errors are. The policy runs as evaluation runs it (deterministic exploration, its noise generator
     reseeded); a BeT policy reads each row's observation window inside its episode, left-padded with the
-    episode's first observation as ``CatFrames`` pads it at evaluation.
+    episode's first observation as ``CatFrames`` pads it at evaluation (``windows``: those of ``ds``, built once
+    by a caller that scores many snapshots; built here otherwise).
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     mid, half = (high + low) / 2, (high - low) / 2
-    windows = None
-    if _is_bet(policy):
-        from torchrl_mcnn.data.windows import EpisodeWindows
-
-        windows = EpisodeWindows(ds.data.select("observation", "action", "episode"), policy.window)
+    if not _is_bet(policy):
+        windows = None
+    elif windows is None:
+        windows = _episode_windows(ds, policy.window)
     reseed_policy(policy)
     was_training = policy.training
     policy.eval()  # as evaluate() runs it: no dropout (BeT's trunk), no training-time behaviour
@@ -1431,33 +1451,29 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
     (:func:`policy_action_error`; at most ``select.holdout_max_rows`` rows per fold, a seeded sample). The folds
     are averaged weighted by held-out rows. No rollout is run and no evaluation or validation seed is read.
     """
-    from torchrl_mcnn.selection import leave_episodes_out
-
     sel = cfg["select"]
     episodes = ds.data["episode"]
     low, high = _action_bounds(ds)
     total: dict[int, float] = {}
     weight_sum = 0
-    for f, (train, held) in enumerate(leave_episodes_out(episodes, int(sel["folds"]), seed=seed)):
-        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+    windows = None  # a BeT's observation windows of ds: the same for every fold and snapshot, built once
+    for f, num_folds, _, held, sub, rows in _holdout_folds(ds, cfg, seed):
         policy, loss, bank = make_policy(method, sub, cfg, seed=seed * 100 + f)
         rb = make_replay_buffer(sub, cfg, method, bank=bank, seed=seed)
-        rows = held.nonzero().squeeze(-1)
-        cap = sel.get("holdout_max_rows")
-        if cap is not None and rows.numel() > int(cap):  # a seeded uniform sample, as holdout_table takes
-            pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
-            rows = rows[pick.sort().values]
         n_held = int(rows.numel())
+        if _is_bet(policy) and windows is None:
+            windows = _episode_windows(ds, policy.window)
 
-        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held) -> dict:
-            total[step] = total.get(step, 0.0) + policy_action_error(policy, ds, rows, low, high) * n_held
+        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held, windows=windows) -> dict:
+            err = policy_action_error(policy, ds, rows, low, high, windows=windows)
+            total[step] = total.get(step, 0.0) + err * n_held
             return {}
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
                      eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False,
                      **backbone_optimizer(cfg, method))
         weight_sum += n_held
-        logger.info("holdout fold %d/%d (%s): %d held-out rows from %d episodes", f + 1, int(sel["folds"]), method,
+        logger.info("holdout fold %d/%d (%s): %d held-out rows from %d episodes", f + 1, num_folds, method,
                     n_held, int(episodes[held].unique().numel()))
     if info is not None:
         info["criterion"] = "action_error"
