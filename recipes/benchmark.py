@@ -1347,7 +1347,7 @@ def main(argv=None) -> None:
     rows = [json.loads(line) for line in args.cache.read_text().splitlines()] if args.cache.exists() else []
     if not args.report_only:
         done = {r.get("job_key", r["key"]) for r in rows}
-        todo = _share_bet_training([j for j in _jobs(args) if j["key"] not in done])
+        todo = _share_variant_training([j for j in _jobs(args) if j["key"] not in done])
         if args.limit is not None:
             todo = todo[: args.limit]
         log.info("%d jobs to run (%d cached rows)", len(todo), len(rows))
@@ -1377,21 +1377,29 @@ def main(argv=None) -> None:
     write_report(rows, args.out, command, args)
 
 
-def _share_bet_training(todo: list[dict]) -> list[dict]:
-    """Folds each ``bet_interp`` job into the ``bet`` job of the same cell, seed and budget when both are to run.
+#: a backbone variant whose network is trained exactly as its baseline's (same module, loss and seed): one
+#: training scores both rows. ``diffusion_interp`` trains an MCNN+Diffusion actor (lambda 1e9), so it runs alone.
+SHARED_VARIANT_TRAINING = {"bet_interp": "bet", "diffusion_bc_interp": "diffusion_bc",
+                           "torchrl_diffusion_interp": "torchrl_diffusion"}
 
-    Both train the same network (``make_backbone_policy`` builds the same BeT and loss for either), so the
-    ``bet`` job trains once and scores both rows; a ``bet_interp`` whose ``bet`` is cached runs on its own.
+
+def _share_variant_training(todo: list[dict]) -> list[dict]:
+    """Folds each variant job (``bet_interp``, ``diffusion_bc_interp``, ``torchrl_diffusion_interp``) into its
+    baseline's job of the same cell, seed and budget when both are to run.
+
+    Both train the same network (``make_backbone_policy`` builds the same module and loss for either), so the
+    baseline's job trains once and scores both rows; a variant whose baseline is cached runs on its own.
     """
-    def sibling(key: str) -> str:
-        return json.dumps({**json.loads(key), "method": "bet_interp"}, sort_keys=True)
-
-    keys = {j["key"] for j in todo if j["grid"] == "backbones" and j["method"] == "bet_interp"}
+    variants = {j["key"] for j in todo if j["grid"] == "backbones" and j["method"] in SHARED_VARIANT_TRAINING}
     folded = set()
     for j in todo:
-        if j["grid"] == "backbones" and j["method"] == "bet" and sibling(j["key"]) in keys:
-            j["variant_key"] = sibling(j["key"])
-            folded.add(j["variant_key"])
+        for variant, base in SHARED_VARIANT_TRAINING.items():
+            if j["grid"] != "backbones" or j["method"] != base:
+                continue
+            sibling = json.dumps({**json.loads(j["key"]), "method": variant}, sort_keys=True)
+            if sibling in variants:
+                j["variant_key"], j["variant_method"] = sibling, variant
+                folded.add(sibling)
     return [j for j in todo if j["key"] not in folded]
 
 
@@ -1419,8 +1427,9 @@ class _Serial:
 
 # ----------------------------------------------------------------------------- backbones grid (issue 10)
 BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
-                         "bet_interp", "torchrl_diffusion")
-RAW_INPUT_METHODS = ("torchrl_diffusion",)  # as shipped: no input normalization, so not keyed or reported by one
+                         "bet_interp", "torchrl_diffusion", "diffusion_bc_interp", "torchrl_diffusion_interp")
+#: as shipped: no input normalization, so not keyed or reported by one
+RAW_INPUT_METHODS = ("torchrl_diffusion", "torchrl_diffusion_interp")
 BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")  # utils.BET_METHODS, here without importing torch for the report
 
 
@@ -1554,16 +1563,17 @@ def run_backbone_job(job: dict) -> list[dict]:
                                  eval_fn=eval_fn, eval_interval=int(cfg["select"]["interval"]), resume=False,
                                  **utils.backbone_optimizer(cfg, job["method"]))
     step_ms = 1000 * (time.perf_counter() - t_train - spent[0]) / job["steps"]
-    # the last weights, to score bet_interp from them after bet's best snapshot is loaded (extra state included)
+    # the last weights, to score the variant from them after the baseline's best snapshot is loaded (extra state too)
     trained = copy.deepcopy(policy.state_dict()) if job.get("variant_key") else None
     train_seconds = time.perf_counter() - t_train
     shared = {"step_ms": step_ms, "history": history, "train_seconds": train_seconds}
     rows = [{**base, "method": job["method"], **_score_backbone(job["method"], policy, ds, cfg, job, snapshots, val),
              **shared, "seconds": time.perf_counter() - t0}]
-    if job.get("variant_key"):  # bet_interp trains the same BeT as bet (same seed, config and loss): score it here
+    if job.get("variant_key"):  # the variant trains the same network (same seed, config and loss): score it here
+        variant = job.get("variant_method", "bet_interp")
         policy.load_state_dict(trained)
-        rows.append({**base, "key": job["variant_key"], "method": "bet_interp", "trained_with": job["key"],
-                     **_score_backbone("bet_interp", policy, ds, cfg, job, snapshots, val), **shared,
+        rows.append({**base, "key": job["variant_key"], "method": variant, "trained_with": job["key"],
+                     **_score_backbone(variant, policy, ds, cfg, job, snapshots, val), **shared,
                      "seconds": time.perf_counter() - t0})
     return rows
 
@@ -1602,7 +1612,9 @@ def _score_backbone(method: str, policy, ds, cfg: dict, job: dict, snapshots, va
 BB_LABEL = {"nn1": "1-NN", "diffusion_bc": "Diffusion-BC (eps)", "diffusion_bc_x0": "Diffusion-BC (x0)",
             "torchrl_diffusion": "TorchRL DiffusionActor (as shipped)", "mcnn_diffusion": "MCNN+Diffusion",
             "diffusion_interp": "Diffusion variant (every point a memory)", "bet": "BeT", "mcnn_bet": "MCNN+BeT",
-            "bet_interp": "BeT variant (every point a memory)"}
+            "bet_interp": "BeT variant (every point a memory)",
+            "diffusion_bc_interp": "Diffusion-BC (eps) variant (every point a memory, action blended)",
+            "torchrl_diffusion_interp": "TorchRL DiffusionActor variant (every point a memory, action blended)"}
 BB_OFFICIAL = {"diffusion": "1M steps, lr 3e-5 (Adam), batch 256", "bet": "1M steps, AdamW lr 5.5e-5 wd 2e-4, batch 256, 6x6x120 trunk"}
 
 
@@ -1986,7 +1998,9 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                              f"on {len(seeds)} seed(s)"
                              + (" (both score below 5: neither policy has learned the task at this budget, so this "
                                 "says nothing about the memories)." if low else "."))
-        for v, parents in (("diffusion_interp", ("nn1", "diffusion_bc", "diffusion_bc_x0")), ("bet_interp", ("nn1", "bet"))):
+        for v, parents in (("diffusion_interp", ("nn1", "diffusion_bc", "diffusion_bc_x0")), ("bet_interp", ("nn1", "bet")),
+                           ("diffusion_bc_interp", ("nn1", "diffusion_bc")),
+                           ("torchrl_diffusion_interp", ("nn1", "torchrl_diffusion"))):
             if v not in methods:
                 continue
             have_p = [p for p in parents if (c, p) in stats]

@@ -480,15 +480,32 @@ def test_bet_interp_is_folded_into_the_bet_job_of_the_same_seed():
     cell = ["--grid", "backbones", "--tasks", "door-expert", "--num-episodes", "10", "--methods", "bet", "bet_interp",
             "mcnn_bet", "--seeds", "0", "1", "--bet-trunk", "small"]
     jobs = benchmark._jobs(parse(cell))
-    todo = benchmark._share_bet_training(list(jobs))
+    todo = benchmark._share_variant_training(list(jobs))
     assert sorted(j["method"] for j in todo) == ["bet", "bet", "mcnn_bet", "mcnn_bet"]
     by_seed = {j["seed"]: j for j in todo if j["method"] == "bet"}
     interp = {j["seed"]: j["key"] for j in jobs if j["method"] == "bet_interp"}
     assert {s: j["variant_key"] for s, j in by_seed.items()} == interp  # each bet scores its own seed's variant
     # a bet already cached: its bet_interp runs on its own
-    alone = benchmark._share_bet_training([j for j in jobs if not (j["method"] == "bet" and j["seed"] == 0)])
+    alone = benchmark._share_variant_training([j for j in jobs if not (j["method"] == "bet" and j["seed"] == 0)])
     assert [j["seed"] for j in alone if j["method"] == "bet_interp"] == [0]
     assert "variant_key" not in next(j for j in alone if j["method"] == "bet_interp")
+
+
+def test_diffusion_variants_are_folded_into_their_baselines_jobs():
+    parse = benchmark.build_parser().parse_args
+    jobs = benchmark._jobs(parse(["--grid", "backbones", "--tasks", "pen-expert", "--num-episodes", "10", "--methods",
+                                  "diffusion_bc", "diffusion_bc_interp", "torchrl_diffusion", "torchrl_diffusion_interp",
+                                  "diffusion_interp", "--seeds", "0"]))
+    todo = benchmark._share_variant_training(list(jobs))
+    assert sorted(j["method"] for j in todo) == ["diffusion_bc", "diffusion_interp", "torchrl_diffusion"]
+    by = {j["method"]: j for j in todo}
+    variant = {j["method"]: j["key"] for j in jobs}
+    assert by["diffusion_bc"]["variant_key"] == variant["diffusion_bc_interp"]
+    assert by["diffusion_bc"]["variant_method"] == "diffusion_bc_interp"
+    assert by["torchrl_diffusion"]["variant_method"] == "torchrl_diffusion_interp"
+    assert "variant_key" not in by["diffusion_interp"]  # it trains an MCNN+Diffusion actor: its own job
+    # TorchRL's actor reads the raw observation whatever the setting: neither its row nor its variant's is keyed by one
+    assert json.loads(variant["torchrl_diffusion_interp"]).get("input_norm") is None
 
 
 @pytest.mark.slow
@@ -503,7 +520,7 @@ def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
                                "backbone.window": 3, "backbone.num_bins": 8, "backbone.kmeans_iters": 5})
     bet, interp = (next(j for j in jobs if j["method"] == m) for m in ("bet", "bet_interp"))
     separate = benchmark.run_backbone_job(dict(interp))[0]
-    (shared_job,) = benchmark._share_bet_training([dict(bet), dict(interp)])
+    (shared_job,) = benchmark._share_variant_training([dict(bet), dict(interp)])
     shared = benchmark.run_backbone_job(shared_job)
     assert [r["method"] for r in shared] == ["bet", "bet_interp"] and shared[1]["key"] == interp["key"]
     # every backbone row records how its evaluations searched the memories (the report's leave-one-out note reads it)

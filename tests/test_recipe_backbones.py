@@ -35,7 +35,7 @@ def _cfg(tmp_path, method: str, **over) -> dict:
     if method in utils.BET_METHODS:
         cfg["backbone"].update(TINY_BET)
         cfg["optim"]["lr"] = 1e-3
-    if method == "torchrl_diffusion":
+    if method in ("torchrl_diffusion", "torchrl_diffusion_interp"):
         cfg["backbone"]["torchrl_num_steps"] = 5  # its 100 shipped steps cost ~7 s per door episode
     cfg.update(over)
     return cfg
@@ -117,6 +117,35 @@ def test_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone(datasets_path,
     bet.set_seed(3)
     far.set_seed(3)
     torch.testing.assert_close(far(off_data.clone())["action"], bet(off_data.clone())["action"])
+
+
+@pytest.mark.parametrize("method", ["diffusion_bc_interp", "torchrl_diffusion_interp"])
+def test_action_blended_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone(datasets_path, tmp_path, method):
+    """The variants of Diffusion-BC (eps) and TorchRL's DiffusionActor: the trained policy is the baseline's own
+    network, its action blended with every data point's by an MCNNPolicyWrapper."""
+    from tensordict import TensorDict
+
+    from torchrl_mcnn.modules import MCNNPolicyWrapper
+
+    cfg = _cfg(tmp_path, method)
+    ds = utils.make_dataset(cfg)
+    policy, _, _ = utils.make_policy(method, ds, cfg, seed=0)
+    base, _, _ = utils.make_policy(utils.VARIANT_OF[method], ds, cfg, seed=0)
+    assert type(policy) is type(base)  # the same network and loss as the baseline: one training serves both rows
+    nn1, _, _ = utils.make_policy("nn1", ds, cfg, seed=0)
+    obs = ds.obs[torch.arange(0, 300, 7)] + 0.01  # off every data point
+    zero = utils.backbone_variant(policy, ds, cfg, lamda=0.0)
+    assert isinstance(zero, MCNNPolicyWrapper) and zero.policy is policy
+    torch.testing.assert_close(zero(TensorDict({"observation": obs}, obs.shape[:1]))["action"],
+                               nn1(TensorDict({"observation": obs}, obs.shape[:1]))["action"].clamp(-1, 1))
+    far = utils.backbone_variant(policy, ds, cfg, lamda=1e9)
+    utils.reseed_policy(far)  # reseeds the policy inside (the stochastic samplers draw the same noise)
+    torch.manual_seed(5)
+    got = far(TensorDict({"observation": obs}, obs.shape[:1]))["action"]
+    utils.reseed_policy(policy)
+    torch.manual_seed(5)
+    want = policy(TensorDict({"observation": obs}, obs.shape[:1]))["action"].clamp(-1, 1)
+    torch.testing.assert_close(got, want)
 
 
 @pytest.mark.parametrize("method", ["mcnn_diffusion", "bet"])

@@ -8,7 +8,8 @@ defaults:
 task: door-human          # pointmaze-{umaze,medium,large}, door-human, pen-expert, door-expert, or a Minari id
 method: mcnn              # mcnn | mlp_bc | mcnn_interp | mlp_bc_oversample | nn1 | vinn
                           # backbone=diffusion: diffusion_bc | diffusion_bc_x0 | torchrl_diffusion | mcnn_diffusion
-                          #   | diffusion_interp;  backbone=bet: bet | mcnn_bet | bet_interp
+                          #   | diffusion_interp | diffusion_bc_interp | torchrl_diffusion_interp;
+                          #   backbone=bet: bet | mcnn_bet | bet_interp
 download: false           # for a remote Minari id, when online
 num_episodes: null        # keep the first N episodes (e.g. 5, 10, 25, 100 expert demos)
 num_steps: null           # or keep the first N transitions (PointMaze: 10000, 100000, 1000000)

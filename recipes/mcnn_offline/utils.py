@@ -44,10 +44,17 @@ logger = logging.getLogger("mcnn_offline")
 
 MLP_METHODS = ("mcnn", "mlp_bc", "mcnn_interp", "mlp_bc_oversample")
 #: the diffusion and behaviour-transformer methods (issue 10); each names the backbone group it needs
-DIFFUSION_METHODS = ("diffusion_bc", "diffusion_bc_x0", "torchrl_diffusion", "mcnn_diffusion", "diffusion_interp")
+DIFFUSION_METHODS = ("diffusion_bc", "diffusion_bc_x0", "torchrl_diffusion", "mcnn_diffusion", "diffusion_interp",
+                     "diffusion_bc_interp", "torchrl_diffusion_interp")
 BET_METHODS = ("bet", "mcnn_bet", "bet_interp")
 BACKBONE_METHODS = DIFFUSION_METHODS + BET_METHODS
-INTERP_BACKBONE_METHODS = ("diffusion_interp", "bet_interp")  # every point a memory, the backbone a full policy
+#: every point a memory, the backbone trained as a full policy, lambda chosen after training. ``diffusion_interp``
+#: (x0 diffusion) and ``bet_interp`` blend inside the sampler as MCNN+Diffusion / MCNN+BeT do; the variants of
+#: Diffusion-BC (eps) and TorchRL's DiffusionActor blend the policy's action (:class:`MCNNPolicyWrapper`).
+INTERP_BACKBONE_METHODS = ("diffusion_interp", "bet_interp", "diffusion_bc_interp", "torchrl_diffusion_interp")
+#: the variant of each backbone baseline: the method that trains the same network
+VARIANT_OF = {"diffusion_interp": "diffusion_bc_x0", "bet_interp": "bet", "diffusion_bc_interp": "diffusion_bc",
+              "torchrl_diffusion_interp": "torchrl_diffusion"}
 TRAINED_METHODS = MLP_METHODS + BACKBONE_METHODS
 NONPARAMETRIC_METHODS = ("nn1", "vinn")
 METHODS = TRAINED_METHODS + NONPARAMETRIC_METHODS
@@ -1600,14 +1607,14 @@ def make_backbone_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed:
         )
         from torchrl_mcnn.objectives.diffusion import DiffusionPolicyLoss, MCNNDiffusionLoss
 
-        if method == "torchrl_diffusion":  # as TorchRL ships it: raw observation, 100 linear-beta steps
+        if method in ("torchrl_diffusion", "torchrl_diffusion_interp"):  # as shipped: raw observation, 100 steps
             actor, loss = make_torchrl_diffusion_actor(obs.shape[-1], spec, num_steps=int(bb.get("torchrl_num_steps", 100)))
             return actor, loss, None
         kw = dict(num_steps=int(bb.get("num_steps", 5)), beta_schedule=bb.get("beta_schedule", "vp"),
                   mode=bb.get("eval_mode", "stochastic"), seed=seed, t_dim=int(bb.get("t_dim", 16)),
                   hidden=int(bb.get("hidden", 256)), depth=int(bb.get("depth", 3)))
-        if method in ("diffusion_bc", "diffusion_bc_x0"):
-            prediction = "epsilon" if method == "diffusion_bc" else "x0"
+        if method in ("diffusion_bc", "diffusion_bc_x0", "diffusion_bc_interp"):
+            prediction = "x0" if method == "diffusion_bc_x0" else "epsilon"
             actor = DiffusionPolicyActor.from_data(obs, spec, input_norm=norm, prediction=prediction, **kw)
             return actor, DiffusionPolicyLoss(actor), None
         loc, scale, clip = input_normalization(obs, norm)
@@ -1685,10 +1692,17 @@ def backbone_optimizer(cfg: Mapping[str, Any], method: str) -> dict[str, Any]:
     return {}
 
 
+def _unwrap(policy):
+    """The policy inside an :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper` (else ``policy``)."""
+    from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
+
+    return policy.policy if isinstance(policy, MCNNPolicyWrapper) else policy
+
+
 def _is_bet(policy) -> bool:
     from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
 
-    return isinstance(policy, (BeTActor, MCNNBeTActor))
+    return isinstance(_unwrap(policy), (BeTActor, MCNNBeTActor))
 
 
 def needs_window_env(policy) -> bool:
@@ -1702,7 +1716,7 @@ def make_policy_env(policy, task):
     if _is_bet(policy):
         from torchrl_mcnn.modules.bet import make_bet_env_transform
 
-        env.append_transform(make_bet_env_transform(policy.window))
+        env.append_transform(make_bet_env_transform(_unwrap(policy).window))
     return env
 
 
@@ -1710,6 +1724,7 @@ def reseed_policy(policy) -> None:
     """Restarts a seeded stochastic policy's own noise generator (diffusion, BeT): evaluations repeat exactly."""
     from torchrl_mcnn.modules.diffusion import DiffusionPolicyActor, MCNNDiffusionActor
 
+    policy = _unwrap(policy)
     if isinstance(policy, (DiffusionPolicyActor, MCNNDiffusionActor)):
         policy.sampler.reseed()
     elif _is_bet(policy):
@@ -1719,8 +1734,9 @@ def reseed_policy(policy) -> None:
 def is_backbone_memory_actor(policy) -> bool:
     from torchrl_mcnn.modules.bet import MCNNBeTActor
     from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
+    from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
 
-    return isinstance(policy, (MCNNDiffusionActor, MCNNBeTActor))
+    return isinstance(policy, (MCNNDiffusionActor, MCNNBeTActor, MCNNPolicyWrapper))
 
 
 def rollout_memory_figures(result: EvalResult) -> dict[str, float]:
@@ -1743,10 +1759,15 @@ def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: floa
 
     ``diffusion_interp`` trains an MCNN+Diffusion actor over all points as a full policy, so its
     variant is that actor with ``lamda`` set; ``bet_interp`` trains BeT, whose network and bins are
-    put into an MCNN+BeT actor over all points. ``lamda = 0`` is 1-NN, ``1e9`` the backbone.
+    put into an MCNN+BeT actor over all points. Any other policy (Diffusion-BC eps, TorchRL's
+    DiffusionActor: ``diffusion_bc_interp``, ``torchrl_diffusion_interp``) has its action blended by an
+    :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper` (a wrapper passed in gets ``lamda`` set).
+    ``lamda = 0`` is 1-NN, ``1e9`` the backbone.
     """
     from torchrl_mcnn.memories.bank import MemoryBank
     from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
+    from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
+    from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
 
     if isinstance(policy, BeTActor):
         low, high = _action_bounds(ds)
@@ -1756,6 +1777,12 @@ def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: floa
                                action_spec=_backbone_spec(low, high), lamda=float(lamda),
                                lipschitz=float(bb.get("lipschitz", 1.0)), seed=policy.sampler.seed, **_bet_trunk(bb))
         variant.network.load_state_dict(policy.network.state_dict())
+        variant.eval()
+        return variant
+    if not isinstance(policy, (MCNNDiffusionActor, MCNNPolicyWrapper)):
+        low, high = _action_bounds(ds)
+        variant = MCNNPolicyWrapper(policy, MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)),
+                                    action_spec=_backbone_spec(low, high), lamda=float(lamda))
         variant.eval()
         return variant
     _set_lamda(policy, lamda)

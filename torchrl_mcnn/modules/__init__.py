@@ -9,6 +9,7 @@
 * :mod:`~torchrl_mcnn.modules.bet`: behaviour transformers (BeT) and MCNN+BeT (the bin offset blended);
 * :mod:`~torchrl_mcnn.modules.probabilistic`: :class:`ProbabilisticMCNNActor` for SAC / IQL / CQL fine-tuning,
   :class:`LambdaSchedule` and :func:`share_memories`;
+* :mod:`~torchrl_mcnn.modules.wrapper`: :class:`MCNNPolicyWrapper` (memories around any trained policy's action);
 * :mod:`~torchrl_mcnn.modules.trust_region`: :class:`TrustRegionActor` (the action within a radius of a frozen
   snapshot: offline-to-online fine-tuning of a deterministic actor);
 * :mod:`~torchrl_mcnn.modules.dynamics`: :class:`DynamicsModel` fitted on demonstrations, for the closed-loop
@@ -35,6 +36,7 @@ from torchrl_mcnn.modules.normalization import (
 )
 from torchrl_mcnn.modules.probabilistic import LambdaSchedule, ProbabilisticMCNNActor, share_memories
 from torchrl_mcnn.modules.trust_region import TrustRegionActor
+from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
 
 __all__ = [
     "MCNNActor",
@@ -62,6 +64,7 @@ __all__ = [
     "ProbabilisticMCNNActor",
     "share_memories",
     "TrustRegionActor",
+    "MCNNPolicyWrapper",
     "DynamicsModel",
     "fit_dynamics_model",
     "one_step_error",
