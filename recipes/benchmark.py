@@ -224,7 +224,9 @@ def _jobs(args) -> list[dict]:
         # overrides equal to the default config are dropped, so the paper setting that several ablation
         # tables share is trained once and reported in each of them
         # (a norms-grid job keeps its normalization explicit, so its key does not change with the default)
-        j["overrides"] = {k: v for k, v in j["overrides"].items() if _get(defaults, k) != v or j["grid"] == "norms"}
+        # (and a backbone variant's k candidates, which its grid pins to [1] unless --backbone-ks is given)
+        j["overrides"] = {k: v for k, v in j["overrides"].items()
+                          if _get(defaults, k) != v or j["grid"] == "norms" or (j["grid"], k) == ("backbones", "interp.ks")}
         j["key"] = json.dumps(
             {k: j.get(k) for k in ("grid", "cell", "method", "seed", "overrides", "episodes", "steps", *_OPTIONAL_KEYS)
              if k not in _OPTIONAL_KEYS or j.get(k) is not None}, sort_keys=True
@@ -531,6 +533,12 @@ def _mean(rows, key):
 
 def _fmt(x, nd=1):
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _fmt_choice(row: dict, lamda_key: str, k_key: str) -> str:
+    """A backbone variant's chosen lambda, with its k where that is not 1 (``k=10 0.3``)."""
+    k = row.get(k_key) or 1
+    return _fmt_lambda(row.get(lamda_key)) if k == 1 else f"k={k} {_fmt_lambda(row.get(lamda_key))}"
 
 
 def _fmt_lambda(x) -> str:
@@ -1316,6 +1324,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backbones grid: BeT windows per batch (else optim.batch_size, 256; each window trains all its tokens)")
     p.add_argument("--bet-sampling", choices=["sample", "argmax"], default="sample",
                    help="backbones grid: BeT's bin at evaluation (official: a multinomial sample; argmax: the most likely)")
+    p.add_argument("--backbone-ks", type=int, nargs="+", default=None,
+                   help="backbones grid: the variants' k candidates (default 1; part of the key otherwise)")
     p.add_argument("--bet-bins", type=int, default=None,
                    help="backbones grid: BeT's number of k-means action bins K (else the official 64)")
     p.add_argument("--snapshots", type=int, default=4, help="backbones grid: validation snapshots per run")
@@ -1428,6 +1438,8 @@ class _Serial:
 # ----------------------------------------------------------------------------- backbones grid (issue 10)
 BACKBONE_GRID_METHODS = ("diffusion_bc", "mcnn_diffusion", "diffusion_bc_x0", "diffusion_interp", "bet", "mcnn_bet",
                          "bet_interp", "torchrl_diffusion", "diffusion_bc_interp", "torchrl_diffusion_interp")
+#: the backbones' interpolating variants (utils.INTERP_BACKBONE_METHODS)
+BACKBONE_VARIANT_METHODS = ("diffusion_interp", "bet_interp", "diffusion_bc_interp", "torchrl_diffusion_interp")
 #: as shipped: no input normalization, so not keyed or reported by one
 RAW_INPUT_METHODS = ("torchrl_diffusion", "torchrl_diffusion_interp")
 BET_GRID_METHODS = ("bet", "mcnn_bet", "bet_interp")  # utils.BET_METHODS, here without importing torch for the report
@@ -1497,6 +1509,10 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
                     over["optim.lr"] = args.diffusion_lr
+            if method in BACKBONE_VARIANT_METHODS and args.backbone_ks and list(args.backbone_ks) != [1]:
+                if any(k < 1 for k in args.backbone_ks):
+                    raise ValueError(f"--backbone-ks must be positive integers, got {args.backbone_ks}.")
+                over["interp.ks"] = list(args.backbone_ks)
             # TorchRL's DiffusionActor reads the raw observation whatever the setting: one row serves every norm
             jobs.append(dict(grid="backbones", cell=cell, method=method, seed=seed, episodes=episodes, overrides=over,
                              steps=steps, snapshots=args.snapshots,
@@ -1514,6 +1530,9 @@ def _backbone_cfg(job: dict) -> dict:
     cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
                num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
     cfg["interp"]["lambdas"] = list(INTERP_LAMBDAS)
+    # the backbone variants' k = 1 candidates unless --backbone-ks says otherwise (in the key): the rows measured so
+    # far chose lambda among k = 1 candidates only, and each further k adds a validation rollout per lambda
+    cfg["interp"]["ks"] = [1]
     cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
     cfg["select"].update(mode="rollout", early_stop=True, val_episodes=job["val_episodes"], val_seed=VAL_SEED,
                          interval=max(job["steps"] // max(job.get("snapshots") or 4, 1), 1))
@@ -1589,8 +1608,8 @@ def _score_backbone(method: str, policy, ds, cfg: dict, job: dict, snapshots, va
         from torchrl_mcnn.selection import choose_candidate
 
         chosen = utils.parse_candidate(choose_candidate(table, higher_is_better=True))
-        last_policy = utils.backbone_variant(policy, ds, cfg, lamda=chosen["lamda"])
-        last_extra = {"lamda": chosen["lamda"], "validation_variant": table}
+        last_policy = utils.backbone_variant(policy, ds, cfg, lamda=chosen["lamda"], k=chosen["k"])
+        last_extra = {"lamda": chosen["lamda"], "k": chosen["k"], "validation_variant": table}
     else:
         last_policy = policy
     result, diag = utils.run_eval(last_policy, ds, job["episodes"], EVAL_SEED)
@@ -1599,12 +1618,14 @@ def _score_backbone(method: str, policy, ds, cfg: dict, job: dict, snapshots, va
         utils.backbone_variant(policy, ds, cfg, lamda=utils.NETWORK_ONLY)
     best_policy, selection = utils.select_policy(method, policy, ds, cfg, job["seed"], snapshots, val)
     chosen = selection["chosen"]
-    if chosen["step"] == job["steps"] and (not variant or chosen.get("lamda") == last_extra.get("lamda")):
+    if chosen["step"] == job["steps"] and (not variant or (chosen.get("lamda"), chosen.get("k"))
+                                           == (last_extra.get("lamda"), last_extra.get("k"))):
         best = {k: last[k] for k in last}  # the same weights (and lambda), reseeded: the same episodes
     else:
         r, d = utils.run_eval(best_policy, ds, job["episodes"], EVAL_SEED)
         best = {**utils.summarize(r), **d}
     return {**last, **last_extra, "best": best, "best_step": chosen["step"], "best_lamda": chosen.get("lamda"),
+            "best_k": chosen.get("k"),
             "validation": {str(k): v for k, v in val.items()},
             "selection": {k: v for k, v in selection.items() if k != "chosen"}}
 
@@ -1942,7 +1963,8 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 continue
             s, b = _stats(rs), _stats(_best_rows(rs))
             stats[(c, m)] = (rs, s, b)
-            lam = (f"{', '.join(_fmt_lambda(r.get('lamda')) for r in rs)} / {', '.join(_fmt_lambda(r.get('best_lamda')) for r in rs)}"
+            lam = (f"{', '.join(_fmt_choice(r, 'lamda', 'k') for r in rs)} / "
+                   f"{', '.join(_fmt_choice(r, 'best_lamda', 'best_k') for r in rs)}"
                    if m.endswith("_interp") else "")
             trunk = f" ({_trunk(rs[0])})" if _trunk(rs[0]) else ""
             if m == "nn1":

@@ -508,6 +508,24 @@ def test_diffusion_variants_are_folded_into_their_baselines_jobs():
     assert json.loads(variant["torchrl_diffusion_interp"]).get("input_norm") is None
 
 
+def test_backbone_variants_take_k_candidates_from_the_command_line():
+    parse = benchmark.build_parser().parse_args
+    base = ["--grid", "backbones", "--tasks", "pen-expert", "--num-episodes", "10", "--methods", "diffusion_bc",
+            "diffusion_bc_interp", "bet_interp", "--seeds", "0"]
+    plain = {j["method"]: j for j in benchmark._jobs(parse(base))}
+    assert all("interp.ks" not in j["overrides"] for j in plain.values())  # k = 1: the keys of the rows measured
+    assert benchmark._backbone_cfg(plain["diffusion_bc_interp"])["interp"]["ks"] == [1]
+    knn = {j["method"]: j for j in benchmark._jobs(parse([*base, "--backbone-ks", "1", "10"]))}
+    assert knn["diffusion_bc_interp"]["overrides"]["interp.ks"] == [1, 10] and "interp.ks" in knn["bet_interp"]["overrides"]
+    assert "interp.ks" not in knn["diffusion_bc"]["overrides"]  # the baseline has no variant to choose
+    assert benchmark._backbone_cfg(knn["diffusion_bc_interp"])["interp"]["ks"] == [1, 10]
+    assert knn["diffusion_bc_interp"]["key"] != plain["diffusion_bc_interp"]["key"]
+    with pytest.raises(ValueError, match="--backbone-ks"):
+        benchmark._jobs(parse([*base, "--backbone-ks", "0"]))
+    row = {"lamda": 0.3, "k": 10, "best_lamda": 1e9, "best_k": 1}
+    assert benchmark._fmt_choice(row, "lamda", "k") == "k=10 0.3" and benchmark._fmt_choice(row, "best_lamda", "best_k") == "1e9"
+
+
 @pytest.mark.slow
 def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
     parse = benchmark.build_parser().parse_args

@@ -59,7 +59,8 @@ def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
         assert 0.0 <= saved["w_eval_mean"] <= 1.0
     if method in utils.INTERP_BACKBONE_METHODS:
         table = saved["selection"]["validation_variant"]
-        assert set(table) == {"k=1,lamda=0", "k=1,lamda=1e+09"}
+        # interp.ks [1, 10]: the k-nearest kernel around every backbone (lambda 1e9 is the backbone whatever k is)
+        assert set(table) == {"k=1,lamda=0", "k=1,lamda=1e+09", "k=10,lamda=0"}
         assert saved["selection"]["chosen"]["lamda"] in (0.0, 1e9)
         if saved["selection"]["chosen"]["lamda"] == 0.0:  # lambda 0: every action is the nearest data point's
             assert saved["w_eval_mean"] == 1.0 and saved["w_eval_gt_05"] == 1.0
@@ -81,6 +82,28 @@ def test_holdout_selection_of_a_backbone_scores_its_own_held_out_actions(dataset
     errors = {int(k): v for k, v in sel["holdout_errors"].items()}
     assert seeds == [1000] and set(errors) == {12, 24} and all(0 < v < 4 for v in errors.values())
     assert sel["chosen"] == {"step": min(errors, key=errors.get)}
+
+
+@pytest.mark.parametrize("method", ["diffusion_bc_interp", pytest.param("bet_interp", marks=pytest.mark.slow)])
+def test_holdout_selection_of_a_backbone_variant_chooses_k_lambda_and_step(datasets_path, tmp_path, method,
+                                                                          monkeypatch):
+    """select.mode=holdout for a backbone's variant: every (k, lambda, step) scored by the held-out action error of
+    the fold's backbone with the fold's training points as memories; no rollout but the final evaluation's."""
+    cfg = _cfg(tmp_path, method, checkpoint={"interval": 0, "resume": False})
+    cfg["select"].update(mode="holdout", folds=3)
+    seeds = []
+    real = utils.run_eval
+    monkeypatch.setattr(utils, "run_eval", lambda p, ds, n, seed, **kw: (seeds.append(seed), real(p, ds, n, seed,
+                                                                                                    **kw))[1])
+    final = train.run(cfg)
+    sel = final["selection"]
+    errors = sel["holdout_errors"]
+    want = {utils.candidate_key(k, lam, st) for st in (12, 24) for k, lam in utils.variant_candidates(cfg)}
+    assert seeds == [1000] and set(errors) == want and all(0 <= v < 4 for v in errors.values())
+    best = min(errors, key=errors.get)
+    assert sel["chosen"] == utils.parse_candidate(best)
+    # lambda 0 (the memories alone) is the same 1-NN / VINN action at every step: the network does not enter it
+    assert errors["k=1,lamda=0,step=12"] == pytest.approx(errors["k=1,lamda=0,step=24"])
 
 
 def test_held_out_action_error_of_bet_runs_it_in_eval_mode(datasets_path, tmp_path):
@@ -148,6 +171,41 @@ def test_action_blended_variant_at_lambda_zero_is_one_nn_and_at_1e9_the_backbone
     torch.testing.assert_close(got, want)
 
 
+@pytest.mark.parametrize("method", ["diffusion_interp", "diffusion_bc_interp", "bet_interp"])
+def test_backbone_variant_with_k_nearest_memories_is_vinn_at_lambda_zero(datasets_path, tmp_path, method):
+    """k > 1 around every backbone: lambda 0 gives VINN's action (the kernel over the 10 nearest points), and a
+    large lambda the backbone's own (diffusion_interp: a copy of the trained actor looking up 10 memories)."""
+    from tensordict import TensorDict
+
+    cfg = _cfg(tmp_path, method)
+    ds = utils.make_dataset(cfg)
+    torch.manual_seed(0)
+    policy, _, _ = utils.make_policy(method, ds, cfg, seed=0)
+    vinn, _, _ = utils.make_policy("vinn", ds, cfg, seed=0)
+    rows = torch.arange(0, 300, 7)
+    obs = ds.obs[rows] + 0.01
+    if method == "bet_interp":
+        from torchrl_mcnn.data.windows import EpisodeWindows
+
+        window = EpisodeWindows(ds.data, TINY_BET["window"])[rows]["observation_window"] + 0.01
+        td = TensorDict({"observation_window": window}, rows.shape)
+        obs = window[:, -1]
+    else:
+        td = TensorDict({"observation": obs}, rows.shape)
+    want = vinn(TensorDict({"observation": obs}, rows.shape))["action"].clamp(-1, 1)
+    zero = utils.backbone_variant(policy, ds, cfg, lamda=0.0, k=10)
+    torch.testing.assert_close(zero(td.clone())["action"], want)
+    assert zero.blend.k == 10 and zero is not policy
+    far = utils.backbone_variant(policy, ds, cfg, lamda=1e9, k=10)
+    near = utils.backbone_variant(policy, ds, cfg, lamda=1e9, k=1)
+    utils.reseed_policy(far)
+    torch.manual_seed(1)
+    got = far(td.clone())["action"]
+    utils.reseed_policy(near)
+    torch.manual_seed(1)
+    torch.testing.assert_close(got, near(td.clone())["action"])
+
+
 @pytest.mark.parametrize("method", ["mcnn_diffusion", "bet"])
 def test_resume_gives_the_same_weights(datasets_path, tmp_path, method):
     cfg = _cfg(tmp_path, method)
@@ -208,9 +266,11 @@ def test_backbone_config_errors_name_the_key(tmp_path):
     with pytest.raises(ValueError, match="'backbone.lamda' must be a finite number >= 0"):
         utils.validate_config(cfg)
     cfg = _cfg(tmp_path, "bet_interp")
-    cfg["select"]["mode"] = "holdout"
-    with pytest.raises(ValueError, match="'select.mode' is 'holdout', but bet_interp.*select.mode=rollout"):
+    cfg["select"].update(mode="holdout", criterion="closed_loop")
+    with pytest.raises(ValueError, match="'select.criterion' is 'closed_loop'.*bet_interp.*select.criterion=action_error"):
         utils.validate_config(cfg)
+    cfg["select"]["criterion"] = "action_error"
+    utils.validate_config(cfg)  # holdout selection of a backbone variant: (k, lambda, step) by held-out action error
     with pytest.raises(ValueError, match="Config key 'backbone' is 'gpt'; the groups are bet, diffusion, mlp"):
         utils.apply_backbone({}, "gpt")
     plain = _cfg(tmp_path, "bet")

@@ -32,13 +32,13 @@ memory:                   # the paper's fixed setting
   beta_schedule: official # official | constant | zero
   beta: 0.99
 
-interp:                   # mcnn_interp, the variant: the MLP-BC network + every dataset point as a memory
+interp:                   # the variant: the trained network (MLP-BC; *_interp: the backbone) + every dataset point a memory
   ks: [1, 10]             # nearest memories in the memory term (1: 1-NN-like, 10: VINN-like kernel)
   lambdas: [0.0, 0.3, 1.0, 3.0, 10.0, 1.0e+9]   # 0: the memories alone (1-NN / VINN); 1e9: the network alone
   temperature: 1.0        # the k-NN kernel softmax(-d / T) (VINN: 1)
 
-select:                   # how every trained method chooses its stopping step (and mcnn_interp k, lambda; the
-                          # *_interp backbones lambda, on rollouts only)
+select:                   # how every trained method chooses its stopping step (and the variants, mcnn_interp
+                          # and the *_interp backbones, their k and lambda)
   mode: rollout           # rollout: validation episodes in the simulator | holdout: held-out demo episodes, no simulator
                           # (mcnn and the backbones: the policy's own held-out action error)
   early_stop: true        # keep the best snapshot (every `interval` steps) instead of the last step

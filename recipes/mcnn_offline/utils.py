@@ -176,9 +176,6 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
                              f"of {method} scores the policy's own held-out action error only: pass "
                              f"select.criterion=action_error (the closed-loop criteria run variant candidates "
                              f"around an MLP-BC network: {', '.join(MLP_NETWORK_METHODS)}).")
-        if method in INTERP_BACKBONE_METHODS and mode != "rollout":
-            raise ValueError(f"Config key 'select.mode' is {mode!r}, but {method} chooses lambda on validation "
-                             f"rollouts only: pass select.mode=rollout.")
         if method in ("mcnn_interp", *INTERP_BACKBONE_METHODS):
             ks, lambdas = _get(cfg, "interp.ks"), _get(cfg, "interp.lambdas")
             if not ks or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in ks):
@@ -1448,7 +1445,7 @@ def policy_action_error(policy, ds: Dataset, rows: torch.Tensor, low: torch.Tens
 
 
 def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: str, progress: bool = False,
-                        info: dict | None = None) -> dict[int, float]:
+                        info: dict | None = None) -> dict:
     """Held-out action error of ``method``'s policy at every ``select.interval`` step (lower is better).
 
     The holdout selection of a method scored as it stands (``mcnn``, the backbones; not those of
@@ -1457,6 +1454,10 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
     settings, and at each snapshot step its own actions are scored on the held-out states
     (:func:`policy_action_error`; at most ``select.holdout_max_rows`` rows per fold, a seeded sample). The folds
     are averaged weighted by held-out rows. No rollout is run and no evaluation or validation seed is read.
+
+    Returns ``{step: error}``; for a backbone variant (:data:`INTERP_BACKBONE_METHODS`) ``{candidate_key(k,
+    lamda, step): error}`` instead, each ``(k, lamda)`` of :func:`variant_candidates` scored around the fold's
+    trained backbone with the fold's training points as the memories.
     """
     sel = cfg["select"]
     episodes = ds.data["episode"]
@@ -1471,9 +1472,13 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
         if _is_bet(policy) and windows is None:
             windows = _episode_windows(ds, policy.window)
 
-        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held, windows=windows) -> dict:
-            err = policy_action_error(policy, ds, rows, low, high, windows=windows)
-            total[step] = total.get(step, 0.0) + err * n_held
+        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held, windows=windows, sub=sub) -> dict:
+            if method not in INTERP_BACKBONE_METHODS:
+                scores = {step: policy_action_error(policy, ds, rows, low, high, windows=windows)}
+            else:
+                scores = _variant_fold_errors(policy, sub, ds, cfg, rows, low, high, step, windows)
+            for key, err in scores.items():
+                total[key] = total.get(key, 0.0) + err * n_held
             return {}
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
@@ -1484,7 +1489,24 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
                     n_held, int(episodes[held].unique().numel()))
     if info is not None:
         info["criterion"] = "action_error"
-    return {step: v / weight_sum for step, v in sorted(total.items())}
+    return {key: v / weight_sum for key, v in sorted(total.items(), key=lambda kv: str(kv[0]))}
+
+
+def _variant_fold_errors(policy, sub: Dataset, ds: Dataset, cfg: Mapping[str, Any], rows: torch.Tensor,
+                         low: torch.Tensor, high: torch.Tensor, step: int, windows) -> dict[str, float]:
+    """Held-out action error of each ``(k, lamda)`` variant around a fold's backbone at ``step`` (memories: ``sub``)."""
+    out: dict[str, float] = {}
+    variants: dict[int, Any] = {}
+    try:
+        for k, lam in variant_candidates(cfg):
+            if k not in variants:
+                variants[k] = backbone_variant(policy, sub, cfg, lamda=lam, k=k)
+            _set_lamda(variants[k], lam)
+            out[candidate_key(k, lam, step)] = policy_action_error(variants[k], ds, rows, low, high, windows=windows)
+    finally:
+        if any(v is policy for v in variants.values()):  # diffusion_interp: training goes on as the backbone
+            _set_lamda(policy, NETWORK_ONLY)
+    return out
 
 
 def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any], seed: int,
@@ -1506,7 +1528,20 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     last = int(cfg["optim"]["steps"])
     info: dict[str, Any] = {"select": mode}
     early = bool(sel["early_stop"]) and bool(steps)
-    if mode == "holdout" and method not in MLP_NETWORK_METHODS:  # the policy scored as it stands
+    if mode == "holdout" and method in INTERP_BACKBONE_METHODS:  # (k, lambda, step) by held-out action error
+        errors = holdout_step_errors(ds, cfg, seed, method, info=info)
+        info["holdout_errors"] = errors
+        grid = steps if early else [last]
+        scored = sorted({parse_candidate(key)["step"] for key in errors})
+        missing = [st for st in grid if st not in scored]
+        if missing:
+            raise RuntimeError(f"Holdout selection of {method}: no held-out error at snapshot steps {missing} "
+                               f"(scored: {scored}); snapshots in {str(snapshots.folder)!r} come from another "
+                               "run: pass checkpoint.resume=false or a new run_dir=...")
+        scores = {candidate_key(k, lam, st): errors[candidate_key(k, lam, st)]
+                  for st in grid for k, lam in variant_candidates(cfg)}
+        chosen = parse_candidate(choose_candidate(scores, higher_is_better=False))
+    elif mode == "holdout" and method not in MLP_NETWORK_METHODS:  # the policy scored as it stands
         errors = holdout_step_errors(ds, cfg, seed, method, info=info)
         info["holdout_errors"] = {str(st): e for st, e in errors.items()}
         grid = steps if early else [last]
@@ -1543,10 +1578,11 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     if chosen["step"] in steps:
         snapshots.load(chosen["step"], policy)
     if method in INTERP_BACKBONE_METHODS:
-        table = rollout_variant_table(policy, ds, cfg)
-        info["validation_variant"] = table
-        chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
-        policy = backbone_variant(policy, ds, cfg, lamda=chosen["lamda"])
+        if mode == "rollout":
+            table = rollout_variant_table(policy, ds, cfg)
+            info["validation_variant"] = table
+            chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
+        policy = backbone_variant(policy, ds, cfg, lamda=chosen["lamda"], k=chosen["k"])
     elif method == "mcnn_interp":
         if mode == "rollout":
             table = rollout_variant_table(policy, ds, cfg)
@@ -1754,57 +1790,91 @@ def _set_lamda(actor, lamda: float) -> None:
     blend.lamda.fill_(float(lamda))
 
 
-def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: float):
-    """The backbone's variant at ``lamda``: every dataset point a memory (k = 1), the trained backbone the network.
+def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: float, k: int = 1):
+    """The backbone's variant at ``(k, lamda)``: every dataset point a memory, the trained backbone the network.
 
     ``diffusion_interp`` trains an MCNN+Diffusion actor over all points as a full policy, so its
-    variant is that actor with ``lamda`` set; ``bet_interp`` trains BeT, whose network and bins are
-    put into an MCNN+BeT actor over all points. Any other policy (Diffusion-BC eps, TorchRL's
-    DiffusionActor: ``diffusion_bc_interp``, ``torchrl_diffusion_interp``) has its action blended by an
-    :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper` (a wrapper passed in gets ``lamda`` set).
-    ``lamda = 0`` is 1-NN, ``1e9`` the backbone.
+    variant is that actor with ``lamda`` set (for another ``k``, a copy of it that looks up ``k`` memories);
+    ``bet_interp`` trains BeT, whose network and bins are put into an MCNN+BeT actor over all points. Any other
+    policy (Diffusion-BC eps, TorchRL's DiffusionActor: ``diffusion_bc_interp``, ``torchrl_diffusion_interp``)
+    has its action blended by an :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper` (a wrapper passed in
+    gets ``lamda`` set). ``lamda = 0`` is 1-NN (VINN's action for ``k > 1``), ``1e9`` the backbone; ``k`` and the
+    kernel temperature (``interp.temperature``) mean what they mean for ``mcnn_interp``.
     """
     from torchrl_mcnn.memories.bank import MemoryBank
     from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
     from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
     from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
 
+    temperature = float(cfg["interp"].get("temperature", 1.0))
+    low, high = _action_bounds(ds)
+    if isinstance(policy, MCNNPolicyWrapper) and policy.blend.k != k:
+        policy = policy.policy
     if isinstance(policy, BeTActor):
-        low, high = _action_bounds(ds)
         bb = dict(cfg["backbone"])
         bins = policy.sampler.centers
         variant = MCNNBeTActor(MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)), bins,
                                action_spec=_backbone_spec(low, high), lamda=float(lamda),
-                               lipschitz=float(bb.get("lipschitz", 1.0)), seed=policy.sampler.seed, **_bet_trunk(bb))
+                               lipschitz=float(bb.get("lipschitz", 1.0)), seed=policy.sampler.seed, k=k,
+                               kernel_temperature=temperature, **_bet_trunk(bb))
         variant.network.load_state_dict(policy.network.state_dict())
         variant.eval()
         return variant
     if not isinstance(policy, (MCNNDiffusionActor, MCNNPolicyWrapper)):
-        low, high = _action_bounds(ds)
         variant = MCNNPolicyWrapper(policy, MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)),
-                                    action_spec=_backbone_spec(low, high), lamda=float(lamda))
+                                    action_spec=_backbone_spec(low, high), lamda=float(lamda), k=k,
+                                    kernel_temperature=temperature)
         variant.eval()
         return variant
+    if isinstance(policy, MCNNDiffusionActor) and policy.blend.k != k:
+        return _diffusion_with_k(policy, cfg, k=k, lamda=lamda, temperature=temperature)
     _set_lamda(policy, lamda)
     return policy
 
 
+def _diffusion_with_k(policy, cfg: Mapping[str, Any], *, k: int, lamda: float, temperature: float):
+    """A copy of an MCNN+Diffusion actor (the same weights, bank and sampler seed) looking up ``k`` memories."""
+    from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
+
+    bb = dict(cfg["backbone"])
+    scaler = policy.action_scaler
+    variant = MCNNDiffusionActor(
+        policy.memory_bank, action_low=scaler.low, action_high=scaler.high, lamda=float(lamda),
+        lipschitz=float(policy.blend.lipschitz), k=k, kernel_temperature=temperature,
+        num_steps=policy.schedule.num_steps, beta_schedule=bb.get("beta_schedule", "vp"), mode=policy.sampler.mode,
+        seed=policy.sampler.seed, t_dim=int(bb.get("t_dim", 16)), hidden=int(bb.get("hidden", 256)),
+        depth=int(bb.get("depth", 3)),
+    )
+    # the saved k (and kernel temperature) decide the keys the lookup and blend use: the copy's own
+    state = {key: ({**value, "k": k, **({"temperature": temperature} if "temperature" in value else {})}
+                   if key.endswith("_extra_state") and isinstance(value, dict) and "k" in value else value)
+             for key, value in policy.state_dict().items()}
+    variant.load_state_dict(state)
+    _set_lamda(variant, lamda)
+    variant.eval()
+    return variant
+
+
 def backbone_variant_table(policy, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
-    """Validation-rollout score of each ``k = 1`` variant candidate (``interp.lambdas``) around a backbone."""
-    cands = [(k, lam) for k, lam in variant_candidates(cfg) if k == 1] or [(1, float(x)) for x in cfg["interp"]["lambdas"]]
-    skipped = [c for c in variant_candidates(cfg) if c[0] != 1]
-    if skipped:
-        logger.info("backbone variants use k = 1 only (skipping %s)", skipped)
-    variant = backbone_variant(policy, ds, cfg, lamda=cands[0][1])
-    env = make_policy_env(variant, ds.task)
+    """Validation-rollout score of each variant candidate (``interp.ks`` x ``interp.lambdas``) around a backbone.
+
+    One variant per ``k``; the lambdas only change its blend's ``lamda``.
+    """
     table = {}
+    variants: dict[int, Any] = {}
+    env = None
     try:
-        for k, lam in cands:
-            _set_lamda(variant, lam)
-            table[candidate_key(k, lam)] = rollout_scores(variant, ds, cfg, env=env)
+        for k, lam in variant_candidates(cfg):
+            if k not in variants:
+                variants[k] = backbone_variant(policy, ds, cfg, lamda=lam, k=k)
+                if env is None:
+                    env = make_policy_env(variants[k], ds.task)
+            _set_lamda(variants[k], lam)
+            table[candidate_key(k, lam)] = rollout_scores(variants[k], ds, cfg, env=env)
     finally:
-        env.close()
-        if variant is policy:
+        if env is not None:
+            env.close()
+        if any(v is policy for v in variants.values()):
             _set_lamda(policy, NETWORK_ONLY)
     return table
 
