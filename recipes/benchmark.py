@@ -1995,7 +1995,9 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                     f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} | "
                     f"{_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | – | – |")
     lines += _loo_search_note((c, m, rs) for (c, m), (rs, _, _) in stats.items())
-    lines += ["", "### Targets (reported whichever way they fall)", ""]
+    lines += ["", "### Targets (reported whichever way they fall)", "",
+              f"A difference within {TOL} points counts as equal (\"met\"), so a seed at -0.05 meets a >= target; the "
+              "per-seed figures show where that rule decides.", ""]
     for c in cells:
         cname = " ".join(_cell_name(json.loads(c)))
         for a, bname in (("mcnn_diffusion", "diffusion_bc"), ("mcnn_bet", "bet")):

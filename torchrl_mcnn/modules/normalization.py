@@ -27,6 +27,9 @@ __all__ = [
 class ActionScaler(nn.Module):
     """Maps actions between env units ``[low, high]`` and normalized units ``[-1, 1]``.
 
+    Why not torchrl's ``TanhModule``: it maps a network output into the bounds one way only; the blend also needs
+    the inverse map (memory actions and policy actions into ``[-1, 1]`` units, where the clip and ``L`` apply).
+
     Args:
         low: ``(A,)`` lower bounds (or a scalar); defaults to -1.
         high: ``(A,)`` upper bounds; defaults to 1.
