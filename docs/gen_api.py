@@ -27,6 +27,7 @@ MODULES = [
     "torchrl_mcnn.modules.nonparametric",
     "torchrl_mcnn.modules.probabilistic",
     "torchrl_mcnn.modules.trust_region",
+    "torchrl_mcnn.modules.wrapper",
     "torchrl_mcnn.modules.bet",
     "torchrl_mcnn.objectives.bet",
     "torchrl_mcnn.modules.diffusion",

@@ -59,3 +59,19 @@ def test_every_name_a_namespace_exports_can_be_imported(package):
     module = importlib.import_module(package)
     missing = [name for name in getattr(module, "__all__", []) if not hasattr(module, name)]
     assert not missing, f"{package}.__all__ names what it does not import: {missing}"
+
+
+def test_every_library_module_with_public_names_is_in_the_api_reference():
+    """A new module (e.g. ``modules.wrapper``) must be listed in ``docs/gen_api.py`` to appear in ``docs/api.md``."""
+    import pkgutil
+
+    import torchrl_mcnn
+
+    missing = []
+    for info in pkgutil.walk_packages(torchrl_mcnn.__path__, prefix="torchrl_mcnn."):
+        if info.ispkg or info.name.rsplit(".", 1)[-1].startswith("_") or info.name.endswith("__main__"):
+            continue
+        module = importlib.import_module(info.name)
+        if getattr(module, "__all__", None) and info.name not in gen_api.MODULES:
+            missing.append(info.name)
+    assert not missing, f"modules with public names missing from docs/gen_api.py MODULES: {missing}"
