@@ -540,7 +540,7 @@ EPISODES = 4
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["epsilon", "x0", "mcnn_diffusion", "torchrl"])
+@pytest.mark.parametrize("method", ["epsilon", "x0", "mcnn_diffusion", "torchrl", "epsilon_wrapped"])
 def test_short_training_beats_random_on_door_expert(method, door_expert_5, one_thread):
     from torchrl_mcnn.envs.factory import make_env
     from torchrl_mcnn.evaluation import evaluate_many
@@ -549,10 +549,11 @@ def test_short_training_beats_random_on_door_expert(method, door_expert_5, one_t
     env = make_env("door-expert")
     spec = env.action_spec
     steps = 600
-    if method in ("epsilon", "x0"):
-        actor = DiffusionPolicyActor.from_data(obs, spec, input_norm="zscore", prediction=method, seed=0)
+    if method in ("epsilon", "x0", "epsilon_wrapped"):
+        prediction = "x0" if method == "x0" else "epsilon"
+        actor = DiffusionPolicyActor.from_data(obs, spec, input_norm="zscore", prediction=prediction, seed=0)
         loss = DiffusionPolicyLoss(actor)
-        steps = 2000 if method == "epsilon" else steps
+        steps = 600 if method == "x0" else 2000
     elif method == "mcnn_diffusion":
         actor = MCNNDiffusionActor(build_memories(obs, act, method="random", fraction=0.1, seed=0), action_spec=spec,
                                    seed=0)
@@ -562,6 +563,13 @@ def test_short_training_beats_random_on_door_expert(method, door_expert_5, one_t
         steps = 2000
     first, last = _train(loss, obs, act, steps)
     assert last < first
+    if method == "epsilon_wrapped":  # the variant of Diffusion-BC (eps): every point a memory around the policy
+        from torchrl_mcnn.memories.bank import MemoryBank
+        from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
+
+        low, high = spec.space.low, spec.space.high
+        actor = MCNNPolicyWrapper(actor, MemoryBank.from_tensors(obs, act.clamp(low, high)), action_spec=spec,
+                                  lamda=1.0)
     rnd = TensorDictModule(_UniformRandom(act.shape[-1]), in_keys=["observation"], out_keys=["action"])
     try:
         res = evaluate_many({"policy": actor, "random": rnd}, "door-expert", episodes=EPISODES, seed=0, env=env)
