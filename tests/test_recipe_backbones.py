@@ -66,18 +66,23 @@ def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
             assert saved["w_eval_mean"] == 1.0 and saved["w_eval_gt_05"] == 1.0
 
 
-@pytest.mark.parametrize("method", ["mcnn_bet", pytest.param("mcnn_diffusion", marks=pytest.mark.slow)])
-def test_holdout_selection_of_a_backbone_scores_its_own_held_out_actions(datasets_path, tmp_path, method,
-                                                                          monkeypatch):
-    """select.mode=holdout stops a backbone at its lowest held-out action error (BeT reading the windows of the
-    held-out episodes), with no rollout but the final evaluation's; it used to fail with an AttributeError."""
+def _holdout_run(tmp_path, method: str, monkeypatch):
+    """A recipe run with select.mode=holdout (3 folds); returns its config, final.json and the seeds evaluated."""
     cfg = _cfg(tmp_path, method, checkpoint={"interval": 0, "resume": False})
     cfg["select"].update(mode="holdout", folds=3)
     seeds = []
     real = utils.run_eval
     monkeypatch.setattr(utils, "run_eval", lambda p, ds, n, seed, **kw: (seeds.append(seed), real(p, ds, n, seed,
                                                                                                     **kw))[1])
-    final = train.run(cfg)
+    return cfg, train.run(cfg), seeds
+
+
+@pytest.mark.parametrize("method", ["mcnn_bet", pytest.param("mcnn_diffusion", marks=pytest.mark.slow)])
+def test_holdout_selection_of_a_backbone_scores_its_own_held_out_actions(datasets_path, tmp_path, method,
+                                                                          monkeypatch):
+    """select.mode=holdout stops a backbone at its lowest held-out action error (BeT reading the windows of the
+    held-out episodes), with no rollout but the final evaluation's; it used to fail with an AttributeError."""
+    cfg, final, seeds = _holdout_run(tmp_path, method, monkeypatch)
     sel = final["selection"]
     errors = {int(k): v for k, v in sel["holdout_errors"].items()}
     assert seeds == [1000] and set(errors) == {12, 24} and all(0 < v < 4 for v in errors.values())
@@ -89,13 +94,7 @@ def test_holdout_selection_of_a_backbone_variant_chooses_k_lambda_and_step(datas
                                                                           monkeypatch):
     """select.mode=holdout for a backbone's variant: every (k, lambda, step) scored by the held-out action error of
     the fold's backbone with the fold's training points as memories; no rollout but the final evaluation's."""
-    cfg = _cfg(tmp_path, method, checkpoint={"interval": 0, "resume": False})
-    cfg["select"].update(mode="holdout", folds=3)
-    seeds = []
-    real = utils.run_eval
-    monkeypatch.setattr(utils, "run_eval", lambda p, ds, n, seed, **kw: (seeds.append(seed), real(p, ds, n, seed,
-                                                                                                    **kw))[1])
-    final = train.run(cfg)
+    cfg, final, seeds = _holdout_run(tmp_path, method, monkeypatch)
     sel = final["selection"]
     errors = sel["holdout_errors"]
     want = {utils.candidate_key(k, lam, st) for st in (12, 24) for k, lam in utils.variant_candidates(cfg)}
