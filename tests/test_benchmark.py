@@ -552,6 +552,23 @@ def test_a_shared_bet_job_gives_the_rows_of_two_separate_jobs(datasets_path):
     assert row["method"] == "mcnn_bet" and math.isfinite(row["normalized_mean"])
 
 
+@pytest.mark.slow
+def test_a_shared_diffusion_job_gives_the_variant_row_of_a_separate_job(datasets_path):
+    parse = benchmark.build_parser().parse_args
+    args = parse(["--grid", "backbones", "--tasks", "door-human", "--num-episodes", "3", "--methods", "diffusion_bc",
+                  "diffusion_bc_interp", "--seeds", "0", "--diffusion-steps", "16", "--adroit-episodes", "1",
+                  "--val-episodes", "1", "--snapshots", "2"])
+    jobs = benchmark._jobs(args)
+    base, interp = (next(j for j in jobs if j["method"] == m) for m in ("diffusion_bc", "diffusion_bc_interp"))
+    separate = benchmark.run_backbone_job(dict(interp))[0]
+    (shared_job,) = benchmark._share_variant_training([dict(base), dict(interp)])
+    shared = benchmark.run_backbone_job(shared_job)
+    assert [r["method"] for r in shared] == ["diffusion_bc", "diffusion_bc_interp"] and shared[1]["key"] == interp["key"]
+    for k in ("normalized_per_episode", "lamda", "k", "best_step", "best_lamda", "validation", "validation_variant"):
+        assert shared[1][k] == separate[k], k
+    assert 0.0 <= shared[1]["w_eval_mean"] <= 1.0
+
+
 def test_select_report_names_the_cells_searched_with_the_leave_one_out_index():
     """Variant rows of 100k memories or more cached before the search recorded its warm-up are named; newer rows,
     smaller cells and the baselines are not."""
