@@ -93,6 +93,19 @@ def test_lambda_travels_with_the_state_dict_and_the_bank_after_load():
                                a(TensorDict({"observation": query}, [5]))["action"])
 
 
+def test_a_loaded_bank_with_actions_outside_the_bounds_is_refused_and_nothing_changes():
+    obs, act, policy = _setup()
+    wrapped = _wrapped(obs, act, policy, lamda=3.0)
+    before = {k: v.clone() for k, v in wrapped.state_dict().items() if isinstance(v, torch.Tensor)}
+    bad = wrapped.state_dict()
+    key = next(k for k in bad if k.endswith("memory_bank.actions"))
+    bad[key] = bad[key] * 5  # memory actions far outside [-1, 1]
+    with pytest.raises(ValueError, match="MCNNPolicyWrapper: .* memory actions lie outside the action bounds"):
+        wrapped.load_state_dict(bad)
+    after = wrapped.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in before.items())
+
+
 def test_a_seeded_diffusion_policy_inside_gives_its_own_actions_far_from_memories():
     """The variant of Diffusion-BC (eps) at lambda 1e9: the policy's sampled action, the same noise draw."""
     obs, act, _ = _setup()

@@ -59,7 +59,7 @@ from torch import nn
 from torchrl.data import Bounded
 
 from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
-from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, memory_key_path
+from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, check_memory_actions, memory_key_path
 from torchrl_mcnn.modules.normalization import ActionScaler, InputNorm, ObservationScaler, input_normalization
 
 __all__ = [
@@ -789,17 +789,8 @@ class MCNNDiffusionActor(TensorDictSequential):
 
     def _check_memory_actions(self, actions: torch.Tensor | None = None) -> None:
         """Raises if a memory action lies outside the action bounds (at a memory the policy returns it)."""
-        scaler = self.action_scaler
-        act = self.memory_bank.actions if actions is None else actions.to(scaler.low)
-        tol = 1e-5 * (scaler.high - scaler.low)
-        outside = (act < scaler.low - tol) | (act > scaler.high + tol)
-        if outside.any():
-            row, dim = (int(i) for i in outside.nonzero()[0])
-            raise ValueError(
-                f"MCNNDiffusionActor: {int(outside.any(-1).sum())} of {act.shape[0]} memory actions lie outside the "
-                f"action bounds (first: memory {row}, dim {dim}: {float(act[row, dim]):.4g}). Clip the dataset's "
-                "actions to the bounds, or pass the env's action_spec."
-            )
+        check_memory_actions("MCNNDiffusionActor", self.memory_bank.actions if actions is None else actions,
+                             self.action_scaler)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Loads weights, memories and settings; on any error the actor is left unchanged."""

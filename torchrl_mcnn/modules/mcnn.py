@@ -51,6 +51,7 @@ __all__ = [
     "MCNNBlend",
     "MemoryLookup",
     "check_k",
+    "check_memory_actions",
     "knn_memory_term",
     "memory_key_path",
     "memory_out_keys",
@@ -156,6 +157,27 @@ class MemoryLookup(TensorDictModuleBase):
             tensordict.set(n_distance, dist)
             tensordict.set(n_action, self.memory_bank.actions[idx])
         return tensordict
+
+
+def check_memory_actions(owner: str, actions: torch.Tensor, scaler: ActionScaler) -> None:
+    """Raises if a memory action lies outside the scaler's bounds (within 1e-5 of the range): at a memory the
+    policy returns the memory's action, so it must be one the env accepts.
+
+    Raises:
+        ValueError: naming ``owner``, how many memories are outside, and the first one with its bounds.
+    """
+    act = actions.to(scaler.low)
+    low, high = scaler.low, scaler.high
+    tol = 1e-5 * (high - low)
+    outside = (act < low - tol) | (act > high + tol)
+    if outside.any():
+        row, dim = (int(i) for i in outside.nonzero()[0])
+        raise ValueError(
+            f"{owner}: {int(outside.any(-1).sum())} of {act.shape[0]} memory actions lie outside the "
+            f"action bounds (first: memory {row}, dim {dim}: {float(act[row, dim]):.4g} not in "
+            f"[{float(low[dim]):.4g}, {float(high[dim]):.4g}]). At a memory the policy returns its action: "
+            "clip the dataset's actions to the bounds, or pass the env's action_spec."
+        )
 
 
 def check_k(k) -> int:
@@ -453,21 +475,10 @@ class MCNNActor(TensorDictSequential):
     # ------------------------------------------------------------------ saving and loading
     def _check_memory_actions(self, actions: torch.Tensor | None = None) -> None:
         """Raises if a memory action (the bank's, or ``actions``) lies outside the action bounds (the policy would return it)."""
-        bank, scaler = self.memory_bank, self.blend.action_scaler
+        bank = self.memory_bank
         if actions is None and not bank.is_built:
             return
-        act = bank.memories()[1] if actions is None else actions.to(scaler.low)
-        low, high = scaler.low, scaler.high
-        tol = 1e-5 * (high - low)
-        outside = (act < low - tol) | (act > high + tol)
-        if outside.any():
-            row, dim = (int(i) for i in outside.nonzero()[0])
-            raise ValueError(
-                f"MCNNActor: {int(outside.any(-1).sum())} of {act.shape[0]} memory actions lie outside the "
-                f"action bounds (first: memory {row}, dim {dim}: {float(act[row, dim]):.4g} not in "
-                f"[{float(low[dim]):.4g}, {float(high[dim]):.4g}]). At a memory the policy returns its action: "
-                "clip the dataset's actions to the bounds, or pass the env's action_spec."
-            )
+        check_memory_actions("MCNNActor", bank.memories()[1] if actions is None else actions, self.blend.action_scaler)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Loads weights, memories, ``lamda``, ``L`` and ``squash``; on any error the actor is left unchanged.

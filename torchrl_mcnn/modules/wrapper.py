@@ -43,8 +43,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_mcnn.memories.bank import MemoryBank
-from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k
+from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
+from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, check_memory_actions
 from torchrl_mcnn.modules.normalization import ActionScaler
 
 __all__ = ["MCNNPolicyWrapper"]
@@ -112,13 +112,7 @@ class MCNNPolicyWrapper(TensorDictModuleBase):
             raise ValueError(f"MCNNPolicyWrapper: the action bounds have shape {tuple(scaler.low.shape)} but the "
                              f"memories hold actions of size {action_dim}; pass the unbatched spec of one env.")
         scaler.to(memory_bank.actions.dtype)
-        actions = memory_bank.actions
-        outside = (actions < scaler.low) | (actions > scaler.high)
-        if bool(outside.any()):
-            row = int(outside.any(-1).nonzero()[0])
-            raise ValueError(f"MCNNPolicyWrapper: memory action {row} ({actions[row].tolist()}) lies outside the "
-                             f"action bounds [{scaler.low.tolist()}, {scaler.high.tolist()}], and the policy would "
-                             "return it; clamp the actions to the bounds before building the bank.")
+        check_memory_actions("MCNNPolicyWrapper", memory_bank.actions, scaler)
         self.policy = policy
         self.policy_out_key = out_key if policy_out_key is None else policy_out_key
         self.lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, k=k)
@@ -131,6 +125,17 @@ class MCNNPolicyWrapper(TensorDictModuleBase):
     @property
     def memory_bank(self) -> MemoryBank:
         return self.lookup.memory_bank
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Loads the policy, the memories and ``lamda``; the loaded memory actions are checked against the bounds,
+        and on any error the wrapper is left unchanged (as :meth:`MCNNActor.load_state_dict`)."""
+
+        def load(sd, strict: bool = True, assign: bool = False):
+            out = TensorDictModuleBase.load_state_dict(self, sd, strict=strict, assign=assign)
+            check_memory_actions("MCNNPolicyWrapper", self.memory_bank.actions, self.blend.action_scaler)
+            return out
+
+        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self.lookup(tensordict)
