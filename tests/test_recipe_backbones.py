@@ -205,6 +205,37 @@ def test_backbone_variant_with_k_nearest_memories_is_vinn_at_lambda_zero(dataset
     torch.testing.assert_close(got, near(td.clone())["action"])
 
 
+def test_wrapper_variant_errors_equal_each_candidate_scored_alone_with_one_policy_call(datasets_path, tmp_path):
+    """Holdout scoring of an action-blended variant: every (k, lambda) from one run of the wrapped policy, with the
+    errors policy_action_error gives each candidate scored on its own (a reseeded Diffusion-BC eps policy)."""
+    cfg = _cfg(tmp_path, "diffusion_bc_interp")
+    cfg["interp"].update(ks=[1, 4], lambdas=[0.0, 0.3, 3.0, 1.0e9])
+    ds = utils.make_dataset(cfg)
+    torch.manual_seed(0)
+    policy, _, _ = utils.make_policy("diffusion_bc_interp", ds, cfg, seed=0)
+    low, high = utils._action_bounds(ds)
+    _, _, _, _, sub, rows = next(utils._holdout_folds(ds, cfg, seed=0))  # memories: the other episodes' points
+    rows = rows[::5]
+    candidates = utils.variant_candidates(cfg)
+    variants = {k: utils.backbone_variant(policy, sub, cfg, lamda=0.0, k=k) for k, _ in candidates}
+    want = {}
+    for k, lam in candidates:
+        utils._set_lamda(variants[k], lam)
+        want[utils.candidate_key(k, lam, 7)] = utils.policy_action_error(variants[k], ds, rows, low, high, batch=50)
+    calls = []
+    policy.register_forward_hook(lambda *a: calls.append(1))
+    got = utils.wrapper_variant_errors(variants, candidates, ds, rows, low, high, step=7, batch=50)
+    assert len(calls) == math.ceil(rows.numel() / 50)  # once per batch of rows, not once per candidate
+    assert got.keys() == want.keys() and len(got) == len(candidates) == 7  # one k at 1e9
+    for key in want:
+        assert got[key] == pytest.approx(want[key], rel=1e-6, abs=1e-9), key
+    assert len(set(round(v, 9) for v in got.values())) > 2  # the candidates do differ
+    other, _, _ = utils.make_policy("diffusion_bc_interp", ds, cfg, seed=1)
+    mixed = {1: variants[1], 4: utils.backbone_variant(other, sub, cfg, lamda=0.0, k=4)}
+    with pytest.raises(ValueError, match="must wrap one policy"):
+        utils.wrapper_variant_errors(mixed, candidates, ds, rows, low, high, step=7)
+
+
 @pytest.mark.parametrize("method", ["mcnn_diffusion", "bet"])
 def test_resume_gives_the_same_weights(datasets_path, tmp_path, method):
     cfg = _cfg(tmp_path, method)

@@ -1495,18 +1495,69 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
 def _variant_fold_errors(policy, sub: Dataset, ds: Dataset, cfg: Mapping[str, Any], rows: torch.Tensor,
                          low: torch.Tensor, high: torch.Tensor, step: int, windows) -> dict[str, float]:
     """Held-out action error of each ``(k, lamda)`` variant around a fold's backbone at ``step`` (memories: ``sub``)."""
+    from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
+
     out: dict[str, float] = {}
     variants: dict[int, Any] = {}
     try:
         for k, lam in variant_candidates(cfg):
             if k not in variants:
                 variants[k] = backbone_variant(policy, sub, cfg, lamda=lam, k=k)
+        if all(isinstance(v, MCNNPolicyWrapper) for v in variants.values()):
+            return wrapper_variant_errors(variants, variant_candidates(cfg), ds, rows, low, high, step=step)
+        for k, lam in variant_candidates(cfg):
             _set_lamda(variants[k], lam)
             out[candidate_key(k, lam, step)] = policy_action_error(variants[k], ds, rows, low, high, windows=windows)
     finally:
         if any(v is policy for v in variants.values()):  # diffusion_interp: training goes on as the backbone
             _set_lamda(policy, NETWORK_ONLY)
     return out
+
+
+def wrapper_variant_errors(variants: Mapping[int, Any], candidates, ds: Dataset, rows: torch.Tensor,
+                           low: torch.Tensor, high: torch.Tensor, *, step: int, batch: int = 4096) -> dict[str, float]:
+    """Held-out action error of every ``(k, lamda)`` candidate of wrapper variants, the wrapped policy run once.
+
+    A :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper`'s inner action does not depend on ``k`` or
+    ``lamda``, so it is computed once per row (noise generator reseeded first, as :func:`policy_action_error`
+    does) and each candidate only redoes its lookup (once per ``k``) and blend: the same errors as
+    :func:`policy_action_error` on each candidate for a reseeded policy, at one policy call instead of one per
+    candidate, and paired (one noise draw) for a policy whose noise comes from the global generator (TorchRL's
+    ``DiffusionActor``). ``variants`` maps each ``k`` to a wrapper around the same policy.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
+
+    first = next(iter(variants.values()))
+    if any(v.policy is not first.policy for v in variants.values()):
+        raise ValueError("wrapper_variant_errors: the variants must wrap one policy (one per k).")
+    mid, half = (high + low) / 2, (high - low) / 2
+    candidates = [(int(k), float(lam)) for k, lam in candidates]
+    totals = dict.fromkeys(candidates, 0.0)
+    raw_key = MCNNPolicyWrapper.RAW_KEY
+    modes = {k: v.training for k, v in variants.items()}
+    reseed_policy(first)
+    try:
+        for v in variants.values():
+            v.eval()
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for chunk in rows.split(batch):
+                obs = ds.obs[chunk]
+                raw = first(TensorDict({"observation": obs}, [chunk.numel()])).get(raw_key)
+                target = ds.act[chunk].to(mid.dtype)
+                for k, variant in variants.items():
+                    td = variant.lookup(TensorDict({"observation": obs, raw_key: raw}, [chunk.numel()]))
+                    for kk, lam in candidates:
+                        if kk == k:
+                            _set_lamda(variant, lam)
+                            action = variant.blend(td.clone(False)).get(variant.blend.out_keys[0]).to(mid.dtype)
+                            totals[(kk, lam)] += float((((action - target) / half) ** 2).mean(-1).sum())
+    finally:
+        for k, v in variants.items():
+            v.train(modes[k])
+    n = max(int(rows.numel()), 1)
+    return {candidate_key(k, lam, step): total / n for (k, lam), total in totals.items()}
 
 
 def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any], seed: int,
