@@ -196,6 +196,24 @@ def test_state_dict_saves_lamda_lipschitz_k_and_round_trips():
         _mcnn_actor(obs, act, k=1).load_state_dict(sd)
 
 
+def test_a_loaded_bank_with_actions_outside_the_bounds_is_refused_and_nothing_changes():
+    """MCNNBeTActor loads as the other memory actors do: the loaded memory actions are checked against the bounds
+    (at a memory the actor returns its action) and a refused load leaves every tensor as it was."""
+    obs, act = _data()
+    actor = _mcnn_actor(obs, act, lamda=2.0)
+    before = {k: v.clone() for k, v in actor.state_dict().items() if isinstance(v, torch.Tensor)}
+    bad = _mcnn_actor(*_data(seed=1), lamda=7.0).state_dict()  # other weights, bins, memories and lamda ...
+    key = next(k for k in bad if k.endswith("memory_bank.actions"))
+    bad[key] = bad[key] * 5  # ... and memory actions far outside [-1, 1]
+    with pytest.raises(ValueError, match="MCNNBeTActor: .* memory actions lie outside the action bounds"):
+        actor.load_state_dict(bad)
+    after = actor.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in before.items())
+    bad[key] = bad[key] / 5
+    actor.load_state_dict(bad)
+    assert float(actor.sampler.lamda) == 7.0 and torch.equal(actor.memory_bank.actions, bad[key])
+
+
 # ------------------------------------------------------------------------------------------ losses
 def test_fit_action_bins_finds_the_clusters():
     g = torch.Generator().manual_seed(0)

@@ -139,7 +139,7 @@ def test_errors_name_what_is_wrong():
         MCNNPolicyWrapper(torch.nn.Linear(3, 2), bank, action_spec=spec)
     with pytest.raises(TypeError, match="MemoryBank"):
         MCNNPolicyWrapper(policy, (obs, act), action_spec=spec)
-    with pytest.raises(ValueError, match="empty"):
+    with pytest.raises(RuntimeError, match="MCNNPolicyWrapper: the memory bank is empty"):
         MCNNPolicyWrapper(policy, MemoryBank(3, 2), action_spec=spec)
     with pytest.raises(ValueError, match="k=41 but the bank holds 40"):
         MCNNPolicyWrapper(policy, bank, action_spec=spec, k=41)

@@ -50,9 +50,16 @@ from torchrl.envs import CatFrames, Compose, UnsqueezeTransform
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_mcnn.functional import check_real, clip_beta, memory_weight
-from torchrl_mcnn.memories.bank import MemoryBank
+from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
 from torchrl_mcnn.memories.kmeans import kmeans
-from torchrl_mcnn.modules.mcnn import MemoryLookup, check_k, knn_memory_term, memory_key_path
+from torchrl_mcnn.modules.mcnn import (
+    MemoryLookup,
+    check_k,
+    check_memory_actions,
+    check_memory_bank,
+    knn_memory_term,
+    memory_key_path,
+)
 from torchrl_mcnn.modules.normalization import ActionScaler, InputNorm, ObservationScaler, input_normalization
 
 __all__ = [
@@ -718,19 +725,13 @@ class MCNNBeTActor(TensorDictSequential):
         out_key: NestedKey = "action",
         memory_key: NestedKey = "memory",
     ):
-        if not isinstance(memory_bank, MemoryBank):
-            raise TypeError(f"MCNNBeTActor needs a MemoryBank, got {type(memory_bank).__name__}.")
-        if not memory_bank.is_built:
-            raise RuntimeError("MCNNBeTActor: the memory bank is empty; build it first (`build_memories`).")
+        k = check_memory_bank("MCNNBeTActor", memory_bank, k)
         window = _check_window_size(window)
-        k = check_k(k)
-        if k > memory_bank.num_memories:
-            raise ValueError(f"MCNNBeTActor: k={k} but the bank holds {memory_bank.num_memories} memories.")
         obs_dim, action_dim = memory_bank.obs_dim, memory_bank.action_dim
         if bin_centers.ndim != 2 or bin_centers.shape[-1] != action_dim:
             raise ValueError(f"MCNNBeTActor: bin_centers must be (K, {action_dim}), got {tuple(bin_centers.shape)}.")
         scaler = _scalers(action_spec, action_low, action_high, action_dim)
-        _check_memory_actions(memory_bank.actions, scaler)
+        check_memory_actions("MCNNBeTActor", memory_bank.actions, scaler)
         last = _LastFrame(window_key, ("bet", "observation"), obs_dim, window)
         lookup = MemoryLookup(memory_bank, in_key=("bet", "observation"), memory_key=memory_key, k=k)
         trunk_kwargs = dict(n_layer=n_layer, n_head=n_head, n_embd=n_embd, dropout=dropout, output_dim=output_dim)
@@ -767,6 +768,17 @@ class MCNNBeTActor(TensorDictSequential):
         """Reseeds the bin sampling."""
         self.sampler.set_seed(seed)
 
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Loads the network, bins, memories and ``lamda``; the loaded memory actions are checked against the
+        bounds, and on any error the actor is left unchanged (as :meth:`MCNNActor.load_state_dict`)."""
+
+        def load(sd, strict: bool = True, assign: bool = False):
+            out = TensorDictSequential.load_state_dict(self, sd, strict=strict, assign=assign)
+            check_memory_actions("MCNNBeTActor", self.memory_bank.actions, self.sampler.action_scaler)
+            return out
+
+        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+
     @classmethod
     def from_data(
         cls,
@@ -789,15 +801,3 @@ class MCNNBeTActor(TensorDictSequential):
         kwargs.setdefault("seed", seed)
         return cls(memory_bank, centers, action_spec=action_spec, action_low=action_low, action_high=action_high,
                    input_loc=loc, input_scale=scale, input_clip=clip, **kwargs)
-
-
-def _check_memory_actions(actions: torch.Tensor, scaler: ActionScaler) -> None:
-    low, high = scaler.low, scaler.high
-    outside = (actions.to(low) < low) | (actions.to(low) > high)
-    if outside.any():
-        row, dim = (int(i) for i in outside.nonzero()[0])
-        raise ValueError(
-            f"MCNNBeTActor: {int(outside.any(-1).sum())} memory actions lie outside the action bounds (first: "
-            f"memory {row}, dim {dim}: {float(actions[row, dim]):.4g} not in [{float(low[dim]):.4g}, "
-            f"{float(high[dim]):.4g}]). At a memory the policy returns its action: clip the dataset's actions."
-        )

@@ -59,7 +59,13 @@ from torch import nn
 from torchrl.data import Bounded
 
 from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
-from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, check_memory_actions, memory_key_path
+from torchrl_mcnn.modules.mcnn import (
+    MCNNBlend,
+    MemoryLookup,
+    check_memory_actions,
+    check_memory_bank,
+    memory_key_path,
+)
 from torchrl_mcnn.modules.normalization import ActionScaler, InputNorm, ObservationScaler, input_normalization
 
 __all__ = [
@@ -753,18 +759,9 @@ class MCNNDiffusionActor(TensorDictSequential):
         out_key: NestedKey = "action",
         memory_key: NestedKey = "memory",
     ):
-        if not isinstance(memory_bank, MemoryBank):
-            raise TypeError(f"MCNNDiffusionActor needs a MemoryBank, got {type(memory_bank).__name__}.")
-        if not memory_bank.is_built:
-            raise RuntimeError(
-                "MCNNDiffusionActor: the memory bank is empty. Build it first with "
-                "`torchrl_mcnn.build_memories(observations, actions)`."
-            )
+        k = check_memory_bank("MCNNDiffusionActor", memory_bank, k)
         obs_dim, a_dim = memory_bank.obs_dim, memory_bank.action_dim
         scaler = _action_scaler(action_spec, action_low, action_high, a_dim)
-        k = check_k(k)
-        if k > memory_bank.num_memories:
-            raise ValueError(f"MCNNDiffusionActor: k={k} but the bank holds {memory_bank.num_memories} memories.")
         lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, k=k)
         dtype = scaler.low.dtype
         loc = memory_bank.loc if input_loc is None else torch.as_tensor(input_loc)

@@ -52,6 +52,7 @@ __all__ = [
     "MemoryLookup",
     "check_k",
     "check_memory_actions",
+    "check_memory_bank",
     "knn_memory_term",
     "memory_key_path",
     "memory_out_keys",
@@ -178,6 +179,29 @@ def check_memory_actions(owner: str, actions: torch.Tensor, scaler: ActionScaler
             f"[{float(low[dim]):.4g}, {float(high[dim]):.4g}]). At a memory the policy returns its action: "
             "clip the dataset's actions to the bounds, or pass the env's action_spec."
         )
+
+
+def check_memory_bank(owner: str, memory_bank, k: int = 1) -> int:
+    """The checks every memory actor makes of its bank: a built :class:`MemoryBank` holding at least ``k``
+    memories. Returns ``k`` (checked by :func:`check_k`).
+
+    Raises:
+        TypeError: ``memory_bank`` is not a ``MemoryBank``.
+        RuntimeError: the bank is empty (nothing built yet).
+        ValueError: ``k`` is not a positive int, or larger than the bank.
+    """
+    if not isinstance(memory_bank, MemoryBank):
+        raise TypeError(f"{owner} needs a MemoryBank, got {type(memory_bank).__name__}.")
+    if not memory_bank.is_built:
+        raise RuntimeError(
+            f"{owner}: the memory bank is empty. Build it first with "
+            "`torchrl_mcnn.build_memories(observations, actions)`, `MemoryBank.from_tensors(observations, actions)` "
+            "or `MemoryTransform.init_memories(data)`."
+        )
+    k = check_k(k)
+    if k > memory_bank.num_memories:
+        raise ValueError(f"{owner}: k={k} but the bank holds {memory_bank.num_memories} memories.")
+    return k
 
 
 def check_k(k) -> int:
@@ -420,13 +444,7 @@ class MCNNActor(TensorDictSequential):
         input_scale: torch.Tensor | None = None,
         input_clip: float | None = None,
     ):
-        if not isinstance(memory_bank, MemoryBank):
-            raise TypeError(f"MCNNActor needs a MemoryBank, got {type(memory_bank).__name__}.")
-        if not memory_bank.is_built:
-            raise RuntimeError(
-                "MCNNActor: the memory bank is empty. Build it first with "
-                "`torchrl_mcnn.build_memories(observations, actions)` or `MemoryTransform.init_memories(data)`."
-            )
+        k = check_memory_bank("MCNNActor", memory_bank, k)
         obs_dim, action_dim = memory_bank.obs_dim, memory_bank.action_dim
         if action_spec is not None:
             scaler = ActionScaler.from_spec(action_spec)
@@ -443,9 +461,6 @@ class MCNNActor(TensorDictSequential):
                 f"action bounds have shape {tuple(scaler.low.shape)} but the memories hold actions of size {action_dim}."
             )
         norm_key, raw_key = ("mcnn", "observation"), ("mcnn", "raw_action")
-        k = check_k(k)
-        if k > memory_bank.num_memories:
-            raise ValueError(f"MCNNActor: k={k} but the bank holds {memory_bank.num_memories} memories.")
         lookup = MemoryLookup(memory_bank, in_key=in_key, memory_key=memory_key, k=k)
         scaler_obs = ObservationScaler(
             memory_bank.loc if input_loc is None else torch.as_tensor(input_loc).to(memory_bank.loc),

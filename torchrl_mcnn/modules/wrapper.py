@@ -44,7 +44,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from torchrl_mcnn.memories.bank import MemoryBank, load_or_restore
-from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_k, check_memory_actions
+from torchrl_mcnn.modules.mcnn import MCNNBlend, MemoryLookup, check_memory_actions, check_memory_bank
 from torchrl_mcnn.modules.normalization import ActionScaler
 
 __all__ = ["MCNNPolicyWrapper"]
@@ -69,8 +69,9 @@ class MCNNPolicyWrapper(TensorDictModuleBase):
 
     Raises:
         TypeError: ``policy`` is not a tensordict module, or ``memory_bank`` not a ``MemoryBank``.
-        ValueError: an empty bank, ``k`` larger than the bank, bounds that do not match the memory actions' size,
-            or memory actions outside the bounds.
+        RuntimeError: an empty bank (as every memory actor: :func:`~torchrl_mcnn.modules.mcnn.check_memory_bank`).
+        ValueError: ``k`` larger than the bank, bounds that do not match the memory actions' size, or memory
+            actions outside the bounds.
     """
 
     RAW_KEY = ("mcnn", "raw_action")
@@ -97,14 +98,7 @@ class MCNNPolicyWrapper(TensorDictModuleBase):
             raise TypeError(f"MCNNPolicyWrapper needs a TensorDictModule policy (reading {in_key!r}, writing an "
                             f"action), got {type(policy).__name__}; wrap a plain nn.Module in "
                             "tensordict.nn.TensorDictModule first.")
-        if not isinstance(memory_bank, MemoryBank):
-            raise TypeError(f"MCNNPolicyWrapper needs a MemoryBank, got {type(memory_bank).__name__}.")
-        if not memory_bank.is_built:
-            raise ValueError("MCNNPolicyWrapper: the memory bank is empty; build it first (e.g. "
-                             "`MemoryBank.from_tensors(observations, actions)` or `build_memories`).")
-        k = check_k(k)
-        if k > memory_bank.num_memories:
-            raise ValueError(f"MCNNPolicyWrapper: k={k} but the bank holds {memory_bank.num_memories} memories.")
+        k = check_memory_bank("MCNNPolicyWrapper", memory_bank, k)
         action_dim = memory_bank.action_dim
         scaler = (ActionScaler.from_spec(action_spec, action_dim=action_dim) if action_spec is not None
                   else ActionScaler(action_low, action_high, action_dim=action_dim))
