@@ -94,9 +94,14 @@ def test_holdout_selection_of_a_backbone_variant_chooses_k_lambda_and_step(datas
                                                                           monkeypatch):
     """select.mode=holdout for a backbone's variant: every (k, lambda, step) scored by the held-out action error of
     the fold's backbone with the fold's training points as memories; no rollout but the final evaluation's."""
+    banks = []
+    real_bank = utils.all_points_bank
+    monkeypatch.setattr(utils, "all_points_bank", lambda ds: (banks.append(ds.obs.shape[0]), real_bank(ds))[1])
     cfg, final, seeds = _holdout_run(tmp_path, method, monkeypatch)
     sel = final["selection"]
     errors = sel["holdout_errors"]
+    n = utils.make_dataset(cfg).obs.shape[0]
+    assert len(banks) == 4 and all(b < n for b in banks[:3]) and banks[3] == n  # once per fold, then the final
     want = {utils.candidate_key(k, lam, st) for st in (12, 24) for k, lam in utils.variant_candidates(cfg)}
     assert seeds == [1000] and set(errors) == want and all(0 <= v < 4 for v in errors.values())
     best = min(errors, key=errors.get)

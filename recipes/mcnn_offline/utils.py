@@ -1472,11 +1472,16 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
         if _is_bet(policy) and windows is None:
             windows = _episode_windows(ds, policy.window)
 
-        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held, windows=windows, sub=sub) -> dict:
+        # the variants' memories (the fold's points), built once per fold for every snapshot and k
+        fold_bank = (all_points_bank(sub) if method in INTERP_BACKBONE_METHODS and not _is_mcnn_diffusion(policy)
+                     else None)
+
+        def fold_errors(step: int, policy=policy, rows=rows, n_held=n_held, windows=windows, sub=sub,
+                        fold_bank=fold_bank) -> dict:
             if method not in INTERP_BACKBONE_METHODS:
                 scores = {step: policy_action_error(policy, ds, rows, low, high, windows=windows)}
             else:
-                scores = _variant_fold_errors(policy, sub, ds, cfg, rows, low, high, step, windows)
+                scores = _variant_fold_errors(policy, sub, ds, cfg, rows, low, high, step, windows, bank=fold_bank)
             for key, err in scores.items():
                 total[key] = total.get(key, 0.0) + err * n_held
             return {}
@@ -1493,16 +1498,19 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
 
 
 def _variant_fold_errors(policy, sub: Dataset, ds: Dataset, cfg: Mapping[str, Any], rows: torch.Tensor,
-                         low: torch.Tensor, high: torch.Tensor, step: int, windows) -> dict[str, float]:
-    """Held-out action error of each ``(k, lamda)`` variant around a fold's backbone at ``step`` (memories: ``sub``)."""
+                         low: torch.Tensor, high: torch.Tensor, step: int, windows, bank=None) -> dict[str, float]:
+    """Held-out action error of each ``(k, lamda)`` variant around a fold's backbone at ``step`` (memories: ``sub``,
+    ``bank`` its :func:`all_points_bank` when built by the caller)."""
     from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
 
     out: dict[str, float] = {}
     variants: dict[int, Any] = {}
+    if bank is None and not _is_mcnn_diffusion(policy):
+        bank = all_points_bank(sub)
     try:
         for k, lam in variant_candidates(cfg):
             if k not in variants:
-                variants[k] = backbone_variant(policy, sub, cfg, lamda=lam, k=k)
+                variants[k] = backbone_variant(policy, sub, cfg, lamda=lam, k=k, bank=bank)
         if all(isinstance(v, MCNNPolicyWrapper) for v in variants.values()):
             return wrapper_variant_errors(variants, variant_candidates(cfg), ds, rows, low, high, step=step)
         for k, lam in variant_candidates(cfg):
@@ -1836,12 +1844,31 @@ def rollout_memory_figures(result: EvalResult) -> dict[str, float]:
                 w_eval_gt_05=float((w > 0.5).float().mean()), d_eval_median=float(d.median()))
 
 
+def _is_mcnn_diffusion(policy) -> bool:
+    """``diffusion_interp``'s actor: its variants keep its own bank (every point, built with the actor)."""
+    from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
+
+    return isinstance(policy, MCNNDiffusionActor)
+
+
 def _set_lamda(actor, lamda: float) -> None:
     blend = actor.blend if hasattr(actor, "blend") else actor.sampler
     blend.lamda.fill_(float(lamda))
 
 
-def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: float, k: int = 1):
+def all_points_bank(ds: Dataset):
+    """Every point of ``ds`` a memory, actions inside the env's bounds: the bank of the backbone variants.
+
+    Built once per dataset by the callers that try several ``k`` (:func:`backbone_variant_table`, holdout
+    scoring) and shared by the variants: one copy of the points and one search structure, not one per ``k``.
+    """
+    from torchrl_mcnn.memories.bank import MemoryBank
+
+    low, high = _action_bounds(ds)
+    return MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high))
+
+
+def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: float, k: int = 1, bank=None):
     """The backbone's variant at ``(k, lamda)``: every dataset point a memory, the trained backbone the network.
 
     ``diffusion_interp`` trains an MCNN+Diffusion actor over all points as a full policy, so its
@@ -1850,9 +1877,9 @@ def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: floa
     policy (Diffusion-BC eps, TorchRL's DiffusionActor: ``diffusion_bc_interp``, ``torchrl_diffusion_interp``)
     has its action blended by an :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper` (a wrapper passed in
     gets ``lamda`` set). ``lamda = 0`` is 1-NN (VINN's action for ``k > 1``), ``1e9`` the backbone; ``k`` and the
-    kernel temperature (``interp.temperature``) mean what they mean for ``mcnn_interp``.
+    kernel temperature (``interp.temperature``) mean what they mean for ``mcnn_interp``. ``bank``: the
+    :func:`all_points_bank` of ``ds`` when the caller has built it (else it is built here).
     """
-    from torchrl_mcnn.memories.bank import MemoryBank
     from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor
     from torchrl_mcnn.modules.diffusion import MCNNDiffusionActor
     from torchrl_mcnn.modules.wrapper import MCNNPolicyWrapper
@@ -1864,7 +1891,7 @@ def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: floa
     if isinstance(policy, BeTActor):
         bb = dict(cfg["backbone"])
         bins = policy.sampler.centers
-        variant = MCNNBeTActor(MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)), bins,
+        variant = MCNNBeTActor(all_points_bank(ds) if bank is None else bank, bins,
                                action_spec=_backbone_spec(low, high), lamda=float(lamda),
                                lipschitz=float(bb.get("lipschitz", 1.0)), seed=policy.sampler.seed, k=k,
                                kernel_temperature=temperature, **_bet_trunk(bb))
@@ -1872,7 +1899,7 @@ def backbone_variant(policy, ds: Dataset, cfg: Mapping[str, Any], *, lamda: floa
         variant.eval()
         return variant
     if not isinstance(policy, (MCNNDiffusionActor, MCNNPolicyWrapper)):
-        variant = MCNNPolicyWrapper(policy, MemoryBank.from_tensors(ds.obs, _bounded_actions(ds, low, high)),
+        variant = MCNNPolicyWrapper(policy, all_points_bank(ds) if bank is None else bank,
                                     action_spec=_backbone_spec(low, high), lamda=float(lamda), k=k,
                                     kernel_temperature=temperature)
         variant.eval()
@@ -1914,10 +1941,11 @@ def backbone_variant_table(policy, ds: Dataset, cfg: Mapping[str, Any]) -> dict[
     table = {}
     variants: dict[int, Any] = {}
     env = None
+    bank = None if _is_mcnn_diffusion(policy) else all_points_bank(ds)
     try:
         for k, lam in variant_candidates(cfg):
             if k not in variants:
-                variants[k] = backbone_variant(policy, ds, cfg, lamda=lam, k=k)
+                variants[k] = backbone_variant(policy, ds, cfg, lamda=lam, k=k, bank=bank)
                 if env is None:
                     env = make_policy_env(variants[k], ds.task)
             _set_lamda(variants[k], lam)
