@@ -1529,9 +1529,9 @@ def wrapper_variant_errors(variants: Mapping[int, Any], candidates, ds: Dataset,
     A :class:`~torchrl_mcnn.modules.wrapper.MCNNPolicyWrapper`'s inner action does not depend on ``k`` or
     ``lamda``, so it is computed once per row (noise generator reseeded first, as :func:`policy_action_error`
     does) and each candidate only redoes its lookup (once per ``k``) and blend: the same errors as
-    :func:`policy_action_error` on each candidate for a reseeded policy, at one policy call instead of one per
-    candidate, and paired (one noise draw) for a policy whose noise comes from the global generator (TorchRL's
-    ``DiffusionActor``). ``variants`` maps each ``k`` to a wrapper around the same policy.
+    :func:`policy_action_error` on each candidate (the policy runs as there: deterministic exploration, its own
+    noise generator reseeded; TorchRL's ``DiffusionActor`` adds no noise then), at one policy call instead of one
+    per candidate. ``variants`` maps each ``k`` to a wrapper around the same policy.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
