@@ -1808,10 +1808,23 @@ def _online_section(cache: Path) -> list[str]:
 RERUNS_CACHE = ROOT / "benchmarks" / "results" / "reruns.jsonl"
 
 
+def _search_label(row: dict) -> str:
+    """How a 1-NN row's evaluation searched its memories: ``exact``, or ``approximate (auto)`` where the ``auto``
+    setting met a bank of at least ``AUTO_EXACT_MAX_POINTS`` points (1-NN's memories are its training points).
+    A row without the setting predates it: exact."""
+    from torchrl_mcnn.memories.search import AUTO_EXACT_MAX_POINTS
+
+    setting = row.get("eval_search") or "exact"
+    if setting == "exact" or (setting == "auto" and int(row.get("n_train") or 0) < AUTO_EXACT_MAX_POINTS):
+        return "exact"
+    return f"approximate ({setting})"
+
+
 def _rerun_section(main: list[dict], bb: list[dict], reruns: list[dict] | None = None) -> list[str]:
     """1-NN trains nothing and draws no random number: its main-grid row and a later row of the same cell (the
     backbones grid's, or a rerun in ``benchmarks/results/reruns.jsonl``) differ only in where and when they ran.
-    Their per-episode gap measures how far a rerun on another machine moves a score with nothing else changed."""
+    Their per-episode gap measures how far a rerun on another machine moves a score with nothing else changed,
+    unless their evaluation searched the memories differently (the ``search`` column, :func:`_search_label`)."""
     if reruns is None:
         reruns = ([json.loads(line) for line in RERUNS_CACHE.read_text().splitlines() if line.strip()]
                   if RERUNS_CACHE.exists() else [])
@@ -1824,22 +1837,29 @@ def _rerun_section(main: list[dict], bb: list[dict], reruns: list[dict] | None =
             if n:
                 x = np.asarray(m["normalized_per_episode"][:n], dtype=float)
                 y = np.asarray(b["normalized_per_episode"][:n], dtype=float)
-                pairs.append((" ".join(_cell_name(b["cell"])), source, n, x, y))
+                pairs.append((" ".join(_cell_name(b["cell"])), source, n, x, y,
+                              f"{_search_label(m)} / {_search_label(b)}"))
     if not pairs:
         return []
+    from torchrl_mcnn.memories.search import AUTO_EXACT_MAX_POINTS
+
     lines = ["## The same 1-NN row run twice (reruns in later sessions)", "",
              "1-NN trains nothing and draws no random number. So its main-grid row and a later row of the same cell "
              "differ only in the machine and session that ran them. Each new machine rebuilds the datasets from the "
              "same sources and seeds. The later rows are the backbones grid's and the reruns in "
              "`benchmarks/results/reruns.jsonl`. The first rows of a rerun can agree with the earlier run to the "
              "last digit, or they can drift apart in the last bits until some episodes diverge. Rows of one table "
-             "that were run in different sessions carry this noise too.", "",
-             "| cell | later row | episodes | main grid | later | episodes within 1e-3 | largest per-episode gap |",
-             "|---|---|---|---|---|---|---|"]
-    for name, source, n, x, y in pairs:
+             "that were run in different sessions carry this noise too. Where the search column differs, the two "
+             "evaluations also searched the memories differently: rows without a search setting predate it and "
+             "searched exactly; `auto` searches exactly below "
+             f"{AUTO_EXACT_MAX_POINTS:,} memories and with a recall-tuned faiss index from there.", "",
+             "| cell | later row | episodes | main grid | later | episodes within 1e-3 | largest per-episode gap | "
+             "search (main / later) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, source, n, x, y, search in pairs:
         gap = np.abs(x - y)
         lines.append(f"| {name} | {source} | {n} | {_fmt(float(x.mean()))} | {_fmt(float(y.mean()))} | "
-                     f"{int((gap <= 1e-3).sum())} of {n} | {_fmt(float(gap.max()))} |")
+                     f"{int((gap <= 1e-3).sum())} of {n} | {_fmt(float(gap.max()))} | {search} |")
     return lines + [""]
 
 

@@ -699,8 +699,15 @@ def test_rerun_section_compares_each_later_1nn_row_with_the_main_grid_episode_by
     lines = benchmark._rerun_section(main, [], [later])
     row = next(line for line in lines if line.startswith("| door-expert"))
     # the first 3 episodes (the shorter row): means 50.0 and 60.0, 2 of 3 within 1e-3, the largest gap 30
-    assert row == "| door-expert 10 demos | rerun 2026-12-21 | 3 | 50.0 | 60.0 | 2 of 3 | 30.0 |"
+    assert row == "| door-expert 10 demos | rerun 2026-12-21 | 3 | 50.0 | 60.0 | 2 of 3 | 30.0 | exact / exact |"
     assert benchmark._rerun_section(main, [], []) == []  # nothing to compare: no section
+    # a later row whose evaluation searched approximately (auto at >= 100k memories) says so; below, auto is exact
+    big = {**later, "eval_search": "auto", "n_train": 100_000}
+    row = next(line for line in benchmark._rerun_section(main, [], [big]) if line.startswith("| door-expert"))
+    assert row.endswith("| exact / approximate (auto) |")
+    small = {**later, "eval_search": "auto", "n_train": 2000}
+    row = next(line for line in benchmark._rerun_section(main, [], [small]) if line.startswith("| door-expert"))
+    assert row.endswith("| exact / exact |")
 
 
 def test_a_backbone_row_records_how_its_evaluation_searched_the_memories(datasets_path):
