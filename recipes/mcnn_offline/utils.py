@@ -1552,10 +1552,12 @@ def wrapper_variant_errors(variants: Mapping[int, Any], candidates, ds: Dataset,
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for chunk in rows.split(batch):
                 obs = ds.obs[chunk]
-                raw = first(TensorDict({"observation": obs}, [chunk.numel()])).get(raw_key)
+                base = first(TensorDict({"observation": obs}, [chunk.numel()]))  # its lookup and the policy's action
+                raw = base.get(raw_key)
                 target = ds.act[chunk].to(mid.dtype)
-                for k, variant in variants.items():
-                    td = variant.lookup(TensorDict({"observation": obs, raw_key: raw}, [chunk.numel()]))
+                for k, variant in variants.items():  # one search per k: the first k's is the one just made
+                    td = base if variant is first else variant.lookup(
+                        TensorDict({"observation": obs, raw_key: raw}, [chunk.numel()]))
                     for kk, lam in candidates:
                         if kk == k:
                             _set_lamda(variant, lam)
