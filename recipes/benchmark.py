@@ -1913,6 +1913,23 @@ def _short_of_planned_episodes(cells: list[str], by: dict, methods: tuple[str, .
     return out
 
 
+def _nn1_on_validation(rows: list[dict], which: str) -> tuple[float, int] | None:
+    """What lambda 0 (exactly 1-NN) scored on the validation seeds that chose a variant's lambda, averaged over its
+    training seeds, and over how many episodes: where a variant misses 1-NN on the eval seeds, this says whether
+    the choice saw a weaker 1-NN than the eval seeds hold (``None`` where the rows keep no lambda-0 candidate)."""
+    vals = []
+    for r in rows:
+        cand = (r.get("selection") or {}).get("validation_variant") if which == "best" else None
+        cand = cand or r.get("validation_variant") or {}
+        x = next((x for key, x in cand.items() if key in ("k=1,lamda=0", "k=1,lamda=0.0")), None)
+        if x is not None:
+            vals.append(float(x))
+    eps = {r.get("val_episodes") for r in rows}
+    if not vals or len(eps) != 1 or None in eps:
+        return None
+    return float(np.mean(vals)), int(eps.pop())
+
+
 def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                        mlp_rows: list[dict] | None = None,
                        methods: tuple[str, ...] = BACKBONE_GRID_METHODS) -> list[str]:
@@ -2062,11 +2079,15 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                 ps = {p: _stats(_prefix(picked[p], n_v))["mean"] for p in have_p}
                 top = max(ps, key=ps.get)
                 ok = vs >= ps[top] - TOL
+                val_nn1 = _nn1_on_validation(rows_of[v], which) if not ok and top == "nn1" else None
                 lines.append(f"- {cname}, {which}: {BB_LABEL[v]} {_fmt(vs)} vs max({', '.join(f'{BB_LABEL[p]} {_fmt(x)}' for p, x in ps.items())}) "
                              f"= {_fmt(ps[top])}: **{'met' if ok else 'not met'}**"
                              + (f" (every row on its first {n_v} eval episodes)" if cut_v
                                 else f" (the parents on the variant's first {n_v} eval episodes)" if cut else "")
-                             + ("" if len(have_p) == len(parents) else f" (missing: {', '.join(p for p in parents if p not in have_p)})") + ".")
+                             + ("" if len(have_p) == len(parents) else f" (missing: {', '.join(p for p in parents if p not in have_p)})")
+                             + ("" if val_nn1 is None else
+                                f" (on the validation seeds the lambda choice read, lambda 0 = 1-NN scored {_fmt(val_nn1[0])} "
+                                f"over {val_nn1[1]} episodes, against {_fmt(ps['nn1'])} here)") + ".")
     return lines + [""]
 
 

@@ -791,3 +791,28 @@ def test_a_variant_rerun_at_more_episodes_than_its_parents_is_cut_to_theirs():
 
 def test_lambdas_print_as_the_docs_write_them():
     assert [benchmark._fmt_lambda(x) for x in (0.0, 0.3, 1.0, 10.0, 1e9, None)] == ["0", "0.3", "1", "10", "1e9", "–"]
+
+
+def test_a_variant_missing_1nn_says_what_1nn_scored_on_its_validation_seeds():
+    """pen-expert 10 demos: every variant chose lambda > 0 and missed 1-NN on the eval seeds. The target line adds
+    what lambda 0 (1-NN) scored on the validation episodes that made the choice, read from the variant rows."""
+    cache = ROOT / "benchmarks" / "results"
+    rows = [r for p in sorted(cache.glob("backbones*.jsonl")) for r in map(json.loads, p.read_text().splitlines())
+            if r["cell"] == {"task": "pen-expert", "num_episodes": 10}
+            and (r["method"] == "nn1" or r["method"] in ("diffusion_bc", "diffusion_bc_interp") and r["input_norm"] == "none")]
+    nn1 = [r for r in rows if r["method"] == "nn1"]
+    rows = [r for r in rows if r["method"] != "nn1"] + nn1[:1]
+    variant = [r for r in rows if r["method"] == "diffusion_bc_interp"]
+    assert len(variant) == 3 and nn1
+    targets = "\n".join(benchmark._backbones_section(rows, [])).split("### Targets", 1)[1]
+    line = next(x for x in targets.splitlines() if x.startswith("- pen-expert 10 demos, last: Diffusion-BC (eps) variant"))
+    val = float(np.mean([r["validation_variant"]["k=1,lamda=0"] for r in variant]))
+    assert "**not met**" in line
+    assert (f"lambda 0 = 1-NN scored {benchmark._fmt(val)} over {variant[0]['val_episodes']} episodes, against "
+            f"{benchmark._fmt(nn1[0]['normalized_mean'])} here" in line), line
+    # met targets say nothing of the sort
+    door = [r for p in sorted(cache.glob("backbones*.jsonl")) for r in map(json.loads, p.read_text().splitlines())
+            if r["cell"] == {"task": "door-expert", "num_episodes": 10} and r["method"] in ("nn1", "diffusion_bc_interp")]
+    door_targets = "\n".join(benchmark._backbones_section(door, [])).split("### Targets", 1)[1]
+    assert "**met**" in door_targets and "1-NN scored" not in door_targets
+    assert benchmark._nn1_on_validation([{"val_episodes": 20}], "last") is None
