@@ -403,3 +403,17 @@ def test_deviation_bound_on_real_memories(door_pairs, lam, lip, scale, seed):
     a, w = mcnn_blend(mem_action, distance, raw, lamda=lam, lipschitz=lip)
     assert torch.isfinite(a).all()
     assert ((a - mem_action).abs() <= 2 * (1 - w) + 1e-6).all()
+
+
+def test_a_loss_state_with_memory_actions_outside_the_bounds_is_refused_and_nothing_changes(pairs):
+    """The loss loads the bank into its actor first, then checks the memory actions: a state that loads but whose
+    actions lie outside the bounds is refused, and the loss and the actor keep what they had."""
+    a = _actor(pairs, 0, n=300)
+    loss = MCNNLoss(a)
+    good = loss.state_dict()
+    key = "actor_network_params.module.0.memory_bank.actions"
+    bad = {**good, key: good[key] * 12}
+    with pytest.raises(ValueError, match="outside the action bounds"):
+        loss.load_state_dict(bad)
+    assert all(torch.equal(good[k], v) for k, v in loss.state_dict().items())
+    assert torch.equal(a.memory_bank.actions, good[key])

@@ -874,19 +874,25 @@ def _state_problem(state: Mapping[str, torch.Tensor], allow_empty: bool = False)
     return None
 
 
-def load_or_restore(module: nn.Module, load, state_dict, strict: bool = True, assign: bool = False):
-    """Calls ``load(state_dict, strict=strict, assign=assign)``; if it raises, puts ``module``'s state back.
+def load_or_restore(module: nn.Module, load, state_dict, strict: bool = True, assign: bool = False, check=None):
+    """Calls ``load(state_dict, strict=strict, assign=assign)``, then ``check()`` if given; if either raises, puts
+    ``module``'s state back.
 
     ``nn.Module.load_state_dict`` copies every tensor that fits before it reports the ones that
     did not, so a failed load would leave a module half-loaded (a new memory bank with the old
-    network, for instance). This restores the state it had before, then re-raises.
+    network, for instance). This restores the state it had before, then re-raises. ``check`` is
+    what the loaded state must satisfy (the memory actors pass their memory-action bounds check),
+    so a state that loads but is invalid is refused the same way.
     """
     backup = {
         k: (v.detach().clone() if isinstance(v, torch.Tensor) else copy.deepcopy(v))
         for k, v in module.state_dict().items()
     }
     try:
-        return load(state_dict, strict=strict, assign=assign)
+        out = load(state_dict, strict=strict, assign=assign)
+        if check is not None:
+            check()
+        return out
     except Exception:
         load(backup, strict=False)
         raise

@@ -35,6 +35,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 from typing import Literal
@@ -772,12 +773,10 @@ class MCNNBeTActor(TensorDictSequential):
         """Loads the network, bins, memories and ``lamda``; the loaded memory actions are checked against the
         bounds, and on any error the actor is left unchanged (as :meth:`MCNNActor.load_state_dict`)."""
 
-        def load(sd, strict: bool = True, assign: bool = False):
-            out = TensorDictSequential.load_state_dict(self, sd, strict=strict, assign=assign)
-            check_memory_actions("MCNNBeTActor", self.memory_bank.actions, self.sampler.action_scaler)
-            return out
-
-        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+        return load_or_restore(
+            self, functools.partial(TensorDictSequential.load_state_dict, self), state_dict, strict=strict,
+            assign=assign,
+            check=lambda: check_memory_actions("MCNNBeTActor", self.memory_bank.actions, self.sampler.action_scaler))
 
     @classmethod
     def from_data(

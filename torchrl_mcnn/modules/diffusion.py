@@ -46,6 +46,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 from collections.abc import Mapping
@@ -792,12 +793,8 @@ class MCNNDiffusionActor(TensorDictSequential):
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Loads weights, memories and settings; on any error the actor is left unchanged."""
 
-        def load(sd, strict: bool = True, assign: bool = False):
-            out = TensorDictSequential.load_state_dict(self, sd, strict=strict, assign=assign)
-            self._check_memory_actions()
-            return out
-
-        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+        return load_or_restore(self, functools.partial(TensorDictSequential.load_state_dict, self), state_dict,
+                               strict=strict, assign=assign, check=self._check_memory_actions)
 
     @classmethod
     def from_state_dict(cls, state_dict: Mapping[str, torch.Tensor], **kwargs) -> MCNNDiffusionActor:

@@ -24,6 +24,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 from collections.abc import Sequence
 
@@ -502,12 +503,8 @@ class MCNNActor(TensorDictSequential):
         actions are checked against the loaded action bounds.
         """
 
-        def load(sd, strict: bool = True, assign: bool = False):
-            out = TensorDictSequential.load_state_dict(self, sd, strict=strict, assign=assign)
-            self._check_memory_actions()
-            return out
-
-        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+        return load_or_restore(self, functools.partial(TensorDictSequential.load_state_dict, self), state_dict,
+                               strict=strict, assign=assign, check=self._check_memory_actions)
 
     @classmethod
     def from_state_dict(

@@ -38,6 +38,8 @@ Examples:
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -124,12 +126,10 @@ class MCNNPolicyWrapper(TensorDictModuleBase):
         """Loads the policy, the memories and ``lamda``; the loaded memory actions are checked against the bounds,
         and on any error the wrapper is left unchanged (as :meth:`MCNNActor.load_state_dict`)."""
 
-        def load(sd, strict: bool = True, assign: bool = False):
-            out = TensorDictModuleBase.load_state_dict(self, sd, strict=strict, assign=assign)
-            check_memory_actions("MCNNPolicyWrapper", self.memory_bank.actions, self.blend.action_scaler)
-            return out
-
-        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+        return load_or_restore(
+            self, functools.partial(TensorDictModuleBase.load_state_dict, self), state_dict, strict=strict,
+            assign=assign,
+            check=lambda: check_memory_actions("MCNNPolicyWrapper", self.memory_bank.actions, self.blend.action_scaler))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self.lookup(tensordict)

@@ -175,11 +175,10 @@ class MCNNLoss(ImitationLoss):
                 # size the actor's bank to the saved one (validating it), then point our copy at it
                 self.actor_network.memory_bank.load_state_dict(bank_state, strict=False)
                 self._follow_actor_memories()
-            out = ImitationLoss.load_state_dict(self, sd, strict=strict, assign=assign)
-            self.actor_network._check_memory_actions()
-            return out
+            return ImitationLoss.load_state_dict(self, sd, strict=strict, assign=assign)
 
-        return load_or_restore(self, load, state_dict, strict=strict, assign=assign)
+        return load_or_restore(self, load, state_dict, strict=strict, assign=assign,
+                               check=self.actor_network._check_memory_actions)
 
     def _valid_mask(self, tensordict: TensorDictBase, loss: torch.Tensor) -> torch.Tensor | None:
         """The elements that count: not padded, and valid under TorchRL's automatic masks (as ``_reduce_loss``)."""
