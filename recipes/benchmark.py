@@ -1917,11 +1917,12 @@ def _nn1_on_validation(rows: list[dict], which: str) -> tuple[float, int] | None
     """What lambda 0 (exactly 1-NN) scored on the validation seeds that chose a variant's lambda, averaged over its
     training seeds, and over how many episodes: where a variant misses 1-NN on the eval seeds, this says whether
     the choice saw a weaker 1-NN than the eval seeds hold (``None`` where the rows keep no lambda-0 candidate)."""
+    from utils import candidate_key  # the recipe's name of a candidate, as the rows store it
+
     vals = []
     for r in rows:
         cand = (r.get("selection") or {}).get("validation_variant") if which == "best" else None
-        cand = cand or r.get("validation_variant") or {}
-        x = next((x for key, x in cand.items() if key in ("k=1,lamda=0", "k=1,lamda=0.0")), None)
+        x = (cand or r.get("validation_variant") or {}).get(candidate_key(1, 0.0))
         if x is not None:
             vals.append(float(x))
     eps = {r.get("val_episodes") for r in rows}
