@@ -168,10 +168,15 @@ def _eval_episodes(args, task: str) -> int:
 
 
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
-_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key")
+_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key", "val_rounds")
 
 
 def _jobs(args) -> list[dict]:
+    rounds = getattr(args, "val_rounds", 1)
+    if rounds < 1:
+        raise SystemExit(f"--val-rounds {rounds}: pass 1 (no race) or more rounds")
+    if rounds != 1 and args.grid != "select":
+        raise SystemExit(f"--val-rounds {rounds} is a setting of the select grid, not of --grid {args.grid}")
     jobs = []
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
@@ -188,7 +193,8 @@ def _jobs(args) -> list[dict]:
                                  episodes=episodes, select_interval=args.select_interval,
                                  overrides={} if criterion == "action_error" else {"select.criterion": criterion},
                                  input_norm=None if norm == "isotropic" else norm,
-                                 val_scheme=None if args.val_seeds == "shared" else args.val_seeds))
+                                 val_scheme=None if args.val_seeds == "shared" else args.val_seeds,
+                                 val_rounds=None if rounds == 1 else rounds))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
                 jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, label=norm,
@@ -274,7 +280,8 @@ def _select_cfg(job: dict) -> dict:
     cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
     cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
                num_steps=job["cell"].get("num_steps"), method="mcnn_interp")
-    cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED, interval=job["select_interval"])
+    cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED, interval=job["select_interval"],
+                         val_rounds=job.get("val_rounds") or 1)
     cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
     for k, v in job["overrides"].items():
         _set(cfg, k, v)
@@ -291,9 +298,11 @@ def _val_seed(job: dict, seed: int) -> int:
     """
     if (job.get("val_scheme") or "shared") == "shared":
         return VAL_SEED
-    if job["val_episodes"] > VAL_SEED_STRIDE:
-        raise SystemExit(f"--val-episodes {job['val_episodes']} > {VAL_SEED_STRIDE}: the seeds' validation episodes "
-                         "would overlap; pass fewer validation episodes or --val-seeds shared")
+    rounds = job.get("val_rounds") or 1
+    if job["val_episodes"] * rounds > VAL_SEED_STRIDE:
+        raise SystemExit(f"--val-episodes {job['val_episodes']} x --val-rounds {rounds} > {VAL_SEED_STRIDE}: the "
+                         "seeds' validation episodes would overlap; pass fewer validation episodes or rounds, or "
+                         "--val-seeds shared")
     return VAL_SEED + int(seed) * VAL_SEED_STRIDE
 
 
@@ -315,6 +324,7 @@ def run_select_cell(job: dict) -> list[dict]:
     torch.set_num_threads(1)
     cfg = _select_cfg(job)
     ds = _dataset(cfg)
+    rounds = int(cfg["select"]["val_rounds"])
     per_seed = {}
     given = cfg
     for seed in job["seeds"]:
@@ -336,7 +346,8 @@ def run_select_cell(job: dict) -> list[dict]:
                                      eval_fn=snap, eval_interval=int(cfg["select"]["interval"]), resume=False)
         es_step = choose_candidate(val, higher_is_better=True)
         snaps.load(es_step, policy)
-        variant_val = utils.rollout_variant_table(policy, ds, cfg)
+        # with --val-rounds > 1 the variant's candidates race once every seed is trained (below)
+        variant_val = utils.rollout_variant_table(policy, ds, cfg) if rounds == 1 else None
         holdout_info: dict = {}
         holdout = utils.holdout_table(ds, cfg, seed, info=holdout_info)
         per_seed[seed] = dict(policy=policy, snaps=snaps, val=val, es_step=es_step, variant_val=variant_val,
@@ -353,8 +364,19 @@ def run_select_cell(job: dict) -> list[dict]:
             per_seed[s]["holdout"] = per_seed[s]["holdout_info"]["tables"][used]
     else:
         used = criterion
-    pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds])) for c in per_seed[seeds[0]]["variant_val"]}
-    rollout_choice = utils.parse_candidate(choose_candidate(pooled_val, higher_is_better=True))
+    race = None
+    if rounds > 1:  # one race for the cell: every round plays each seed's next validation episodes
+        for s in seeds:
+            per_seed[s]["snaps"].load(per_seed[s]["es_step"], per_seed[s]["policy"])
+        rollout_choice, race = utils.rollout_variant_race([per_seed[s]["policy"] for s in seeds], ds, cfg,
+                                                          [_val_seed(job, s) for s in seeds])
+        pooled_val = race.pop("validation_variant")
+        for s, table in zip(seeds, race.pop("per_seed"), strict=True):
+            per_seed[s]["variant_val"] = table
+    else:
+        pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds]))
+                      for c in per_seed[seeds[0]]["variant_val"]}
+        rollout_choice = utils.parse_candidate(choose_candidate(pooled_val, higher_is_better=True))
     steps = per_seed[seeds[0]]["snaps"].steps()
     cands = [utils.candidate_key(k, lam, st) for st in steps for k, lam in utils.variant_candidates(cfg)]
     pooled_hold = {c: float(np.mean([per_seed[s]["holdout"][c] for s in seeds])) for c in cands}
@@ -391,7 +413,7 @@ def run_select_cell(job: dict) -> list[dict]:
         emit("mcnn_interp_rollout", utils.make_variant(policy, ds.obs, ds.act, k=rollout_choice["k"],
                                                        lamda=rollout_choice["lamda"], temperature=temperature),
              best_step=d["es_step"], chosen=rollout_choice, validation_variant=d["variant_val"],
-             pooled_validation=pooled_val)
+             pooled_validation=pooled_val, **({"validation_race": race} if race else {}))
         snaps.load(bc_hold_step, policy)
         emit("mlp_bc_es_holdout", policy, best_step=bc_hold_step)
         snaps.load(holdout_choice["step"], policy)
@@ -770,7 +792,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     # one section per network input normalization the select grid ran with, the recipe's default first
     # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
     def sel_group(r):
-        return r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error")
+        return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
+                r.get("val_rounds", 1))
 
     # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
     # (one per cell, seed and normalization: they do not depend on the validation scheme)
@@ -778,11 +801,12 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"]:
         norm_rows.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
                              {**r, "input_norm": r.get("input_norm", "isotropic")})
-    for norm, scheme, crit in sorted({sel_group(r) for r in sel_rows},
-                                     key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error",
-                                                    g[0], g[2])):
-        lines += _select_section([r for r in sel_rows if sel_group(r) == (norm, scheme, crit)], by,
-                                 list(norm_rows.values()), default=norm == default_norm)
+    for group in sorted({sel_group(r) for r in sel_rows},
+                        key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2],
+                                       g[3])):
+        one_round = [r for r in sel_rows if sel_group(r) == (*group[:3], 1)] if group[3] != 1 else []
+        lines += _select_section([r for r in sel_rows if sel_group(r) == group], by,
+                                 list(norm_rows.values()), default=group[0] == default_norm, one_round=one_round)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -904,11 +928,13 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
     return text
 
 
-def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
+def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True,
+                    one_round: list[dict] = ()) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
     ``norm_rows`` (the ``norms`` grid) add MLP-BC at other input normalizations; the targets compare the variant
-    with the strongest MLP-BC of each cell, whatever its normalization.
+    with the strongest MLP-BC of each cell, whatever its normalization. ``one_round``: for a section whose rollout
+    choice was raced (``--val-rounds``), the same grid's rows with one round, compared cell by cell.
     """
     cells, by = _group(sel)
     norm_by: dict = {}
@@ -921,10 +947,12 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     first = sel[0]
     scheme = first.get("val_scheme", "shared")
     criterion = first.get("holdout_criterion", "action_error")
+    rounds = first.get("val_rounds", 1)
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         "" if default else f"; network input {own_norm}, not the recipe's default") + (
         "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + (
-        "" if criterion == "action_error" else f"; holdout criterion `{criterion}`") + ")"
+        "" if criterion == "action_error" else f"; holdout criterion `{criterion}`") + (
+        "" if rounds == 1 else f"; the rollout choice raced over up to {rounds} rounds") + ")"
     if scheme == "per_seed":
         val_text = (f"validation seeds of training seed s from {VAL_SEED} + {VAL_SEED_STRIDE} s, so the pooled evidence "
                     "holds distinct episodes for every seed")
@@ -935,6 +963,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              f"Command: `python recipes/benchmark.py --grid select --input-norm {own_norm} --val-seeds {scheme} "
              f"--val-episodes {first.get('val_episodes', 10)}"
              + ("" if criterion == "action_error" else f" --holdout-criterion {criterion}")
+             + ("" if rounds == 1 else f" --val-rounds {rounds}")
              + " --workers 2` (one job per cell, "
              "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
              f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
@@ -943,7 +972,8 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              "k-nearest-memory term (k in {1, 10}: `a_m = sum softmax(-d) a_i`, `w = sum softmax(-d) exp(-lambda d_i)`; "
              f"lambda in {INTERP_LAMBDAS}). **Rollout selection**: the snapshot with the best validation score "
              f"({val_text}), then the (k, lambda) with the best validation score pooled over the 3 "
-             "seeds. **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
+             "seeds" + ("" if rounds == 1 else _race_text(rounds, first.get("val_episodes", 10)))
+             + ". **Holdout selection**: no simulator; 3 leave-episodes-out folds per seed, each candidate (k, lambda, "
              "step) scored by its held-out action error, pooled over folds and seeds (a fold with more than 50,000 "
              "held-out rows, only the 1M-step PointMaze cells, scores a seeded sample of 50,000: "
              "`select.holdout_max_rows`)"
@@ -979,6 +1009,9 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             lines.append(f"| {task} | {size} | {label} | {_fmt(st['mean'])} ± {_fmt(st['se'])} | {seeds} | "
                          f"{_fmt(100 * st['success'], 0)}% | {chosen} |")
     lines += _loo_search_note((c, key, rs) for (c, key), (_, rs) in results.items())
+    lines += ["", *_choice_stability(by, cells)]
+    if rounds != 1:
+        lines += _race_against_one_round(by, cells, one_round)
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
     if (de10, "mlp_bc") in results and default:
@@ -1033,6 +1066,68 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
                      f"points over {len(gaps)} cells (target: within 2).")
     lines.append("")
     return lines
+
+
+def _race_text(rounds: int, episodes: int) -> str:
+    return (f", in a race (`select.val_rounds={rounds}`): every candidate plays {episodes} validation episodes per "
+            "seed, and after each round the candidates worse than the leader by more than 2 paired standard errors "
+            f"(`select.race_z`) leave, the rest playing each seed's next {episodes}, up to {rounds} rounds; the choice is "
+            "the best pooled mean of those left")
+
+
+def _choice_stability(by: dict, cells: list[str]) -> list[str]:
+    """How stable the rollout choice of (k, lambda) is: the choice made again with each training seed's validation
+    evidence left out in turn (the pooled means of the other seeds), and the chosen candidate's lead."""
+    same, moved, n = 0, [], 0
+    for c in cells:
+        rs = sorted(by.get((c, "mcnn_interp_rollout"), []), key=lambda r: r["seed"])
+        if len(rs) < 2 or not all(r.get("validation_variant") for r in rs):
+            continue
+        n += 1
+        chosen = _candidate(rs[0]["chosen"])
+        cands = list(rs[0]["validation_variant"])
+        alt = []
+        for r in rs:
+            rest = [o["validation_variant"] for o in rs if o is not r]
+            pooled = {k: float(np.mean([t[k] for t in rest])) for k in cands}
+            alt.append(max(cands, key=lambda k: (pooled[k], -cands.index(k))))
+        pooled = rs[0]["pooled_validation"]
+        lead = pooled[chosen] - max((v for k, v in pooled.items() if k != chosen), default=math.nan)
+        if all(a == chosen for a in alt):
+            same += 1
+        else:
+            moved.append(f"{' '.join(_cell_name(json.loads(c)))} ({chosen}, lead {_fmt(lead)}: "
+                         f"{', '.join(alt)})")
+    if not n:
+        return []
+    return [f"- Stability of the rollout choice: with one training seed's validation episodes left out in turn, the "
+            f"other seeds' pooled evidence makes the same (k, lambda) choice in **{same} of {n}** cells."
+            + (f" Where it moves (the choice, its pooled lead over the next candidate, and the choices without seed "
+               f"0, 1, 2): {'; '.join(moved)}." if moved else "")]
+
+
+def _candidate(chosen: dict) -> str:
+    return f"k={chosen['k']},lamda={chosen['lamda']:g}"
+
+
+def _race_against_one_round(by: dict, cells: list[str], one_round: list[dict]) -> list[str]:
+    """The raced rollout choice against the one-round choice of the same cells (same networks, same eval seeds)."""
+    _, ob = _group(one_round) if one_round else ([], {})
+    out = []
+    for c in cells:
+        rs, base = by.get((c, "mcnn_interp_rollout"), []), ob.get((c, "mcnn_interp_rollout"), [])
+        if not rs or not base:
+            continue
+        race = rs[0].get("validation_race") or {}
+        played = sum(race.get("episodes", {}).values())
+        diff, se = _paired(rs, base)
+        out.append(f"{' '.join(_cell_name(json.loads(c)))}: {_candidate(rs[0]['chosen'])} against "
+                   f"{_candidate(base[0]['chosen'])}, {_fmt(diff)} ± {_fmt(se)} (paired), {race.get('rounds')} rounds, "
+                   f"{played} validation episodes played against {sum(len(r['validation_variant']) for r in base) * base[0].get('val_episodes', 10)}")
+    if not out:
+        return []
+    return ["- The race against one round (the same cells' rows without `--val-rounds`: the same trained networks "
+            "and eval seeds, so only the choice differs): " + "; ".join(out) + "."]
 
 
 def _targets(cells, summary, by) -> list[str]:
@@ -1299,6 +1394,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="eval episodes per seed on tasks whose env is PointMaze (project tasks and Minari ids alike)")
     p.add_argument("--val-episodes", type=int, default=20,
                    help="validation episodes per candidate (select grid: per seed, pooled over the seeds)")
+    p.add_argument("--val-rounds", type=int, default=1,
+                   help="select grid: the variant's (k, lambda) race over up to this many rounds of --val-episodes "
+                        "per seed, candidates clearly worse than the leader leaving after each (the recipe's "
+                        "select.val_rounds; 1: one round, the plain best pooled mean)")
     p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
     p.add_argument("--val-seeds", default="per_seed", choices=["per_seed", "shared"],
                    help="select grid: each training seed validates on its own episode seeds (per_seed) or all on "

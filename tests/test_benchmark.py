@@ -238,7 +238,7 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     monkeypatch.setattr(utils, "run_eval", spy)
     args = benchmark.build_parser().parse_args(
         ["--grid", "select", "--tasks", "door-human", "--input-norm", "auto", "--seeds", "0", "1",
-         "--steps", "20", "--select-interval", "10", "--val-episodes", "1"])
+         "--steps", "20", "--select-interval", "10", "--val-episodes", "1", "--val-rounds", "2"])
     job = benchmark._jobs(args)[0]
     job["episodes"] = 1
     rows = benchmark.run_select_cell(job)
@@ -250,9 +250,31 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
         chosen = mine[0]["input_norm_chosen"]
         errors = mine[0]["input_norm_heldout_mse"]
         assert chosen == min(errors, key=errors.get) and set(errors) == set(utils.AUTO_INPUT_NORMS)
+    # --val-rounds 2: one race per cell; a second round plays each seed's next validation episode
+    (variant,) = [r for r in rows if r["method"] == "mcnn_interp_rollout" and r["seed"] == 0]
+    race = variant["validation_race"]
+    assert race["rounds"] in (1, 2) and set(race["episodes"]) == set(variant["pooled_validation"])
+    second = [c for c, n in race["episodes"].items() if n == 2 * 2]  # 2 seeds x 2 rounds
+    assert set(second) == {c for c in race["episodes"] if c not in race["dropped"]} or race["rounds"] == 1
+    firsts = [benchmark.VAL_SEED + s * benchmark.VAL_SEED_STRIDE for s in (0, 1)]
     validation = {s for s in seen if s >= benchmark.VAL_SEED}
-    assert validation == {benchmark.VAL_SEED, benchmark.VAL_SEED + benchmark.VAL_SEED_STRIDE}
+    assert validation == set(firsts) | ({f + 1 for f in firsts} if race["rounds"] == 2 else set())
     assert set(seen) - validation == {benchmark.EVAL_SEED}  # the eval seeds only for the rows' scores
+
+
+def test_select_jobs_race_only_when_asked_and_refuse_rounds_that_overlap_or_do_not_apply():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
+    plain, raced = benchmark._jobs(parse(cell))[0], benchmark._jobs(parse([*cell, "--val-rounds", "3"]))[0]
+    assert "val_rounds" not in plain["key"] and '"val_rounds": 3' in raced["key"]  # the default's keys stay as they were
+    assert benchmark._select_cfg(raced)["select"]["val_rounds"] == 3
+    assert benchmark._select_cfg(plain)["select"]["val_rounds"] == 1
+    with pytest.raises(SystemExit, match=r"--val-episodes 10 x --val-rounds 101 > 1000"):
+        benchmark._jobs(parse([*cell, "--val-rounds", "101"]))
+    with pytest.raises(SystemExit, match="--val-rounds 0: pass 1"):
+        benchmark._jobs(parse([*cell, "--val-rounds", "0"]))
+    with pytest.raises(SystemExit, match="--val-rounds 2 is a setting of the select grid, not of --grid norms"):
+        benchmark._jobs(parse(["--grid", "norms", "--val-rounds", "2"]))
 
 
 def test_select_cell_with_the_auto_criterion_decides_once_per_cell(datasets_path, monkeypatch):

@@ -74,6 +74,50 @@ def test_variant_selected_by_each_mode(datasets_path, tmp_path, mode, monkeypatc
     assert saved["selection"]["chosen"] == sel["chosen"]
 
 
+def test_variant_race_plays_later_validation_episodes_only_for_candidates_still_in_it(datasets_path, tmp_path,
+                                                                                       monkeypatch):
+    """select.val_rounds > 1: round r plays validation seeds val_seed + r * val_episodes, ...; the choice is the
+    best mean of the candidates left; the eval seeds are read only by the final evaluation."""
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"].update(val_rounds=3, race_z=2.0)
+    seen_seeds = _spy_eval_seeds(monkeypatch)
+    final = train.run(cfg)
+    sel = final["selection"]
+    race = sel["validation_race"]
+    cands = [utils.candidate_key(k, lam) for k, lam in utils.variant_candidates(cfg)]
+    assert set(race["episodes"]) == set(cands) and 1 <= race["rounds"] <= 3
+    assert all(race["episodes"][c] == race["dropped"].get(c, race["rounds"] - 1) + 1 for c in cands)
+    validation = [s for s in seen_seeds if s != 1000]
+    snapshots = len(sel["validation_snapshots"])  # the network alone at each snapshot step, on the first seed
+    assert snapshots == 2 and set(validation) <= {50_000, 50_001, 50_002}
+    assert validation.count(50_000) == len(cands) + snapshots
+    assert sum(race["episodes"].values()) == len(validation) - snapshots  # one episode per candidate and round
+    left = {c: sel["validation_variant"][c] for c in cands if c not in race["dropped"]}
+    chosen = utils.candidate_key(sel["chosen"]["k"], sel["chosen"]["lamda"])
+    assert chosen == max(left, key=lambda c: (left[c], -cands.index(c)))
+    assert seen_seeds[-1] == 1000
+
+
+def test_one_round_of_the_race_is_the_pooled_variant_table(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, method="mcnn_interp")
+    cfg["select"].update(val_episodes=2)
+    ds = utils.make_dataset(cfg)
+    nets = [utils.make_policy("mlp_bc", ds, cfg, seed=s)[0] for s in (0, 1)]
+    tables = []
+    for net, first in zip(nets, (50_000, 51_000), strict=True):
+        cfg["select"]["val_seed"] = first
+        tables.append(utils.rollout_variant_table(net, ds, cfg))
+    chosen, race = utils.rollout_variant_race(nets, ds, cfg, [50_000, 51_000])
+    for c, v in race["validation_variant"].items():
+        assert v == pytest.approx((tables[0][c] + tables[1][c]) / 2)
+        assert race["per_seed"][0][c] == pytest.approx(tables[0][c])
+    assert race["rounds"] == 1 and race["dropped"] == {}
+    pooled = {c: (tables[0][c] + tables[1][c]) / 2 for c in tables[0]}
+    assert utils.candidate_key(chosen["k"], chosen["lamda"]) == max(pooled, key=lambda c: (pooled[c], -list(pooled).index(c)))
+    with pytest.raises(ValueError, match="2 policies but 1 validation seeds"):
+        utils.rollout_variant_race(nets, ds, cfg, [50_000])
+
+
 def test_holdout_never_reads_heldout_rollouts_or_eval_seeds(datasets_path, tmp_path, monkeypatch):
     cfg = _cfg(tmp_path, method="mlp_bc")
     cfg["select"]["mode"] = "holdout"
@@ -131,6 +175,9 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
     [
         ("select.mode", "oracle", "select.mode' is 'oracle'"),
         ("select.folds", 1, "select.folds"),
+        ("select.val_rounds", 0, "select.val_rounds"),
+        ("select.race_z", 0, "select.race_z"),
+        ("select.race_z", float("nan"), "select.race_z"),
         ("select.holdout_max_rows", 0, "select.holdout_max_rows"),
         ("select.criterion", "oracle", "select.criterion' is 'oracle'"),
         ("select.model_max_error", 0, "select.model_max_error"),
@@ -143,7 +190,7 @@ def test_make_variant_spans_1nn_vinn_and_bc(datasets_path, tmp_path):
 )
 def test_selection_config_errors(tmp_path, key, value, message):
     cfg = _cfg(tmp_path, method="mcnn_interp")
-    if key.startswith("select.") and key != "select.mode":
+    if key.startswith("select.") and key not in ("select.mode", "select.val_rounds", "select.race_z"):
         cfg["select"]["mode"] = "holdout"
     if key in ("select.model_max_error", "select.closed_loop_max_episodes", "select.model_steps"):
         cfg["select"]["criterion"] = "auto"

@@ -160,6 +160,18 @@ class EvalResult:
             return float(self.mean_subtasks_completed)
         return float(self.normalized_mean) if name == "normalized" else self.mean_return
 
+    @property
+    def episode_scores(self) -> list[float]:
+        """The headline figure of each episode (see :attr:`score_name`): :attr:`score` is their mean.
+
+        Examples:
+            >>> EvalResult("door-human", [0, 1], [1.0, 3.0], [200, 200], [0, 30], [False, True], [10.0, 20.0]).episode_scores
+            [10.0, 20.0]
+        """
+        name = self.score_name
+        values = {"subtasks_completed": self.subtasks_completed, "normalized": self.normalized}.get(name, self.returns)
+        return [float(v) for v in values]
+
     def as_dict(self) -> dict[str, Any]:
         """The summaries and per-episode lists as plain Python values (no rollouts), for logging.
 

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 import itertools
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Hashable, Sequence
 from typing import Literal
 
 import torch
@@ -45,6 +46,7 @@ __all__ = [
     "closed_loop_errors",
     "nearest_memories",
     "choose_candidate",
+    "race_candidates",
     "SELECTION_MODES",
     "HOLDOUT_CRITERIA",
 ]
@@ -298,3 +300,99 @@ def choose_candidate(scores: dict, *, higher_is_better: bool) -> tuple:
     keys = list(scores)
     sign = 1.0 if higher_is_better else -1.0
     return max(keys, key=lambda c: (sign * scores[c], -keys.index(c)))
+
+
+def race_candidates(
+    evaluate: Callable[[Hashable, int], Sequence[float]],
+    candidates: Sequence[Hashable],
+    *,
+    rounds: int,
+    z: float = 2.0,
+    higher_is_better: bool = True,
+) -> tuple[Hashable, dict]:
+    """Chooses among candidates by a paired race: more validation episodes only where they are still needed.
+
+    Round ``r`` scores every candidate still in the race on the same batch of episodes (``evaluate(candidate, r)``
+    returns one score per episode, in the same episode order for every candidate, so that the comparisons are
+    paired). After a round, a candidate whose paired mean difference to the leader (the best mean so far) is worse
+    by more than ``z`` standard errors of that difference leaves the race. The race ends when one candidate is
+    left or after ``rounds`` rounds; the choice is the best mean of the candidates left, ties to the earliest
+    (callers list the simpler candidates first). With ``rounds=1`` this is :func:`choose_candidate` on the first
+    round's means.
+
+    Why: a fixed number of validation episodes either cannot rank close candidates (a 20-episode mean of a
+    high-variance task carries a standard error of 13 points, ``docs/analysis.md``) or spends most of its
+    episodes on candidates that are clearly worse after the first batch. Racing (Maron and Moore's Hoeffding
+    races, here with paired normal-approximation bounds) spends the extra episodes on the candidates the
+    evidence cannot yet separate, with the same episodes for every candidate of a round.
+
+    Args:
+        evaluate: ``evaluate(candidate, round)`` -> the per-episode scores of that round's episodes.
+        candidates: the candidates, simplest first.
+        rounds: the largest number of rounds (``>= 1``).
+        z: how many standard errors worse a candidate must be to leave the race (``> 0``).
+        higher_is_better: whether a higher score is better.
+
+    Returns:
+        The chosen candidate and the evidence: ``means`` (over each candidate's episodes), ``episodes`` (how many
+        each was scored on), ``dropped`` (the round after which each eliminated candidate left) and ``rounds``
+        (the rounds run).
+
+    Raises:
+        ValueError: with no candidates, ``rounds < 1``, ``z`` not a positive finite number, or when
+            ``evaluate`` returns no score, a non-finite score, or different episode counts within a round.
+
+    Examples:
+        >>> import random
+        >>> rng = random.Random(0)
+        >>> noise = [[rng.gauss(0, 10) for _ in range(10)] for _ in range(3)]  # one batch of episodes per round
+        >>> offset = {"a": 0.0, "b": 5.0, "c": 5.2}
+        >>> choice, info = race_candidates(lambda c, r: [x + offset[c] for x in noise[r]], list(offset), rounds=3)
+        >>> choice, info["dropped"], info["episodes"]
+        ('c', {'a': 0, 'b': 0}, {'a': 10, 'b': 10, 'c': 10})
+    """
+    if not candidates:
+        raise ValueError("race_candidates: no candidates.")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ValueError(f"race_candidates: rounds must be an integer >= 1, got {rounds!r}.")
+    if isinstance(z, bool) or not isinstance(z, (int, float)) or not math.isfinite(z) or z <= 0:
+        raise ValueError(f"race_candidates: z must be a positive finite number of standard errors, got {z!r}.")
+    sign = 1.0 if higher_is_better else -1.0
+    order = {c: i for i, c in enumerate(candidates)}
+    scores: dict = {c: [] for c in candidates}
+    alive, dropped = list(candidates), {}
+    played = 0
+    for r in range(rounds):
+        counts = set()
+        for c in alive:
+            got = [float(x) for x in evaluate(c, r)]
+            if not got or not all(math.isfinite(x) for x in got):
+                raise ValueError(f"race_candidates: evaluate({c!r}, {r}) returned {got!r}; expected one finite "
+                                 "score per episode.")
+            scores[c].extend(got)
+            counts.add(len(got))
+        if len(counts) != 1:
+            raise ValueError(f"race_candidates: round {r} scored the candidates on different numbers of episodes "
+                             f"({sorted(counts)}); every candidate of a round must play the same episodes.")
+        played = r + 1
+        mean = {c: sign * sum(scores[c]) / len(scores[c]) for c in alive}
+        leader = max(alive, key=lambda c: (mean[c], -order[c]))
+        if r == rounds - 1:
+            break
+        lead = torch.tensor(scores[leader], dtype=torch.float64)
+        keep = []
+        for c in alive:
+            diff = sign * (lead - torch.tensor(scores[c], dtype=torch.float64))
+            se = float(diff.std()) / math.sqrt(diff.numel()) if diff.numel() > 1 else math.inf
+            if c != leader and float(diff.mean()) > z * se:
+                dropped[c] = r
+            else:
+                keep.append(c)
+        alive = keep
+        if len(alive) == 1:
+            break
+    mean = {c: sum(scores[c]) / len(scores[c]) for c in alive}
+    choice = max(alive, key=lambda c: (sign * mean[c], -order[c]))
+    info = {"means": {c: sum(v) / len(v) for c, v in scores.items()}, "episodes": {c: len(v) for c, v in scores.items()},
+            "dropped": dropped, "rounds": played}
+    return choice, info

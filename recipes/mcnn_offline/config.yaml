@@ -45,6 +45,10 @@ select:                   # how every trained method chooses its stopping step (
   interval: 1000
   val_episodes: 10        # rollout: episodes per candidate, seeds val_seed, val_seed+1, ... (disjoint from eval.seed)
   val_seed: 50000
+  val_rounds: 1           # rollout, the variants' (k, lambda): race over up to this many rounds of val_episodes each;
+                          # after a round, candidates worse than the leader by more than race_z paired standard
+                          # errors leave (1: one round, the plain best mean; selection.race_candidates)
+  race_z: 2.0
   folds: 3                # holdout: leave-episodes-out folds
   holdout_max_rows: 50000 # holdout: score at most this many held-out rows per fold (a seeded uniform sample; the
                           # exact search is quadratic in the data); null: every row

@@ -15,7 +15,7 @@ import pickle
 import re
 import signal
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,6 +152,12 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
         _check_int(cfg, "select.interval", minimum=1, what=" (steps between candidate stopping steps)")
         if mode == "rollout":
             _check_int(cfg, "select.val_episodes", minimum=1)
+            _check_int(cfg, "select.val_rounds", minimum=1, optional=True,
+                       what=" (rounds of select.val_episodes in the variants' race; 1: no race)")
+            z = cfg["select"].get("race_z", 2.0)
+            if isinstance(z, bool) or not isinstance(z, (int, float)) or not math.isfinite(z) or z <= 0:
+                raise ValueError(f"Config key 'select.race_z' must be a positive number of standard errors (how much "
+                                 f"worse than the leader a candidate must be to leave the race), got {z!r}.")
         else:
             _check_int(cfg, "select.folds", minimum=2, what=" (leave-episodes-out folds)")
             _check_int(cfg, "select.holdout_max_rows", minimum=1, optional=True,
@@ -1198,6 +1204,70 @@ def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, A
     return table
 
 
+def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str, Any],
+                         val_seeds: Sequence[int]) -> tuple[dict[str, float], dict[str, Any]]:
+    """The variant's ``(k, lambda)`` chosen by a race on validation rollouts, pooled over ``policies``.
+
+    ``policies`` are trained networks (MLP-BC, or a backbone: see :func:`backbone_variant`), one per training
+    seed, each validated on its own episodes: round ``r`` plays seeds ``val_seeds[i] + r * select.val_episodes``
+    onwards, ``select.val_episodes`` of them, for policy ``i`` and every candidate still in the race
+    (:func:`torchrl_mcnn.selection.race_candidates`, ``select.val_rounds`` rounds at most, ``select.race_z``).
+    With one round this is :func:`rollout_variant_table` (pooled) and its best candidate.
+
+    Returns:
+        The chosen ``{"k", "lamda"}`` and the evidence: ``validation_variant`` (each candidate's mean over all
+        its episodes), ``per_seed`` (the same per policy), ``episodes``, ``dropped`` and ``rounds``.
+    """
+    from torchrl_mcnn.selection import race_candidates
+
+    sel = cfg["select"]
+    n, rounds, z = int(sel["val_episodes"]), int(sel.get("val_rounds") or 1), float(sel.get("race_z", 2.0))
+    if len(val_seeds) != len(policies):
+        raise ValueError(f"rollout_variant_race: {len(policies)} policies but {len(val_seeds)} validation seeds.")
+    temperature = float(cfg["interp"]["temperature"])
+    variants: dict[tuple[int, int], Any] = {}
+    per_seed: list[dict[str, list[float]]] = [{} for _ in policies]
+    shared: dict[str, Any] = {"bank": None, "env": None}
+
+    def variant(i: int, k: int, lam: float):
+        if (i, k) not in variants:
+            p = policies[i]
+            if isinstance(p, MLPBCActor):
+                variants[(i, k)] = make_variant(p, ds.obs, ds.act, k=k, lamda=lam, temperature=temperature)
+            else:
+                if shared["bank"] is None and not _is_mcnn_diffusion(p):
+                    shared["bank"] = all_points_bank(ds)  # one copy of the points for every seed and k
+                variants[(i, k)] = backbone_variant(p, ds, cfg, lamda=lam, k=k, bank=shared["bank"])
+            if shared["env"] is None:
+                shared["env"] = make_policy_env(variants[(i, k)], ds.task)
+        _set_lamda(variants[(i, k)], lam)
+        return variants[(i, k)]
+
+    def evaluate(key: str, r: int) -> list[float]:
+        c = parse_candidate(key)
+        out = []
+        for i, first in enumerate(val_seeds):
+            result, _ = run_eval(variant(i, c["k"], c["lamda"]), ds, n, int(first) + r * n, env=shared["env"],
+                                 diagnostics=False)
+            per_seed[i].setdefault(key, []).extend(result.episode_scores)
+            out += result.episode_scores
+        return out
+
+    try:
+        key, race = race_candidates(evaluate, [candidate_key(k, lam) for k, lam in variant_candidates(cfg)],
+                                    rounds=rounds, z=z, higher_is_better=True)
+    finally:
+        if shared["env"] is not None:
+            shared["env"].close()
+        for p in policies:  # a backbone variant may be the policy itself (MCNN+Diffusion): leave it as given
+            if any(v is p for v in variants.values()):
+                _set_lamda(p, NETWORK_ONLY)
+    chosen = parse_candidate(key)
+    info = {"validation_variant": race["means"], "episodes": race["episodes"], "dropped": race["dropped"],
+            "rounds": race["rounds"], "per_seed": [{c: float(np.mean(v)) for c, v in t.items()} for t in per_seed]}
+    return chosen, info
+
+
 def candidate_key(k: int, lamda: float, step: int | None = None) -> str:
     """A JSON-friendly name of a candidate: ``"k=10,lamda=0.3"`` (``",step=4000"`` with a step)."""
     return f"k={k},lamda={lamda:g}" + (f",step={step}" if step is not None else "")
@@ -1638,17 +1708,19 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
         raise ValueError(f"Unknown select.mode {mode!r}; use one of {SELECTION_MODES}.")
     if chosen["step"] in steps:
         snapshots.load(chosen["step"], policy)
-    if method in INTERP_BACKBONE_METHODS:
-        if mode == "rollout":
+    if method in ("mcnn_interp", *INTERP_BACKBONE_METHODS) and mode == "rollout":
+        if int(sel.get("val_rounds") or 1) > 1:  # a race over the validation episodes (select.val_rounds)
+            kl, race = rollout_variant_race([policy], ds, cfg, [int(sel["val_seed"])])
+            info["validation_variant"] = race.pop("validation_variant")
+            info["validation_race"] = {k: v for k, v in race.items() if k != "per_seed"}
+            chosen.update(kl)
+        else:
             table = rollout_variant_table(policy, ds, cfg)
             info["validation_variant"] = table
             chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
+    if method in INTERP_BACKBONE_METHODS:
         policy = backbone_variant(policy, ds, cfg, lamda=chosen["lamda"], k=chosen["k"])
     elif method == "mcnn_interp":
-        if mode == "rollout":
-            table = rollout_variant_table(policy, ds, cfg)
-            info["validation_variant"] = table
-            chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
         policy = make_variant(policy, ds.obs, ds.act, k=chosen["k"], lamda=chosen["lamda"],
                               temperature=float(cfg["interp"]["temperature"]))
     info["chosen"] = chosen
