@@ -373,6 +373,7 @@ def run_select_cell(job: dict) -> list[dict]:
         pooled_val = race.pop("validation_variant")
         for s, table in zip(seeds, race.pop("per_seed"), strict=True):
             per_seed[s]["variant_val"] = table
+        one_round_choice = utils.parse_candidate(choose_candidate(race["first_round"], higher_is_better=True))
     else:
         pooled_val = {c: float(np.mean([per_seed[s]["variant_val"][c] for s in seeds]))
                       for c in per_seed[seeds[0]]["variant_val"]}
@@ -414,6 +415,15 @@ def run_select_cell(job: dict) -> list[dict]:
                                                        lamda=rollout_choice["lamda"], temperature=temperature),
              best_step=d["es_step"], chosen=rollout_choice, validation_variant=d["variant_val"],
              pooled_validation=pooled_val, **({"validation_race": race} if race else {}))
+        if race:  # the choice the race's first round alone makes, on the same network and eval seeds
+            if one_round_choice == rollout_choice:  # the same actor: its eval is the row above, not run twice
+                rows.append({**rows[-1], "key": job["key"] + f"+mcnn_interp_rollout1+seed{seed}",
+                             "method": "mcnn_interp_rollout1", "chosen": one_round_choice})
+            else:
+                emit("mcnn_interp_rollout1", utils.make_variant(policy, ds.obs, ds.act, k=one_round_choice["k"],
+                                                                lamda=one_round_choice["lamda"],
+                                                                temperature=temperature),
+                     best_step=d["es_step"], chosen=one_round_choice, pooled_validation=race["first_round"])
         snaps.load(bc_hold_step, policy)
         emit("mlp_bc_es_holdout", policy, best_step=bc_hold_step)
         snaps.load(holdout_choice["step"], policy)
@@ -804,9 +814,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for group in sorted({sel_group(r) for r in sel_rows},
                         key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2],
                                        g[3])):
-        one_round = [r for r in sel_rows if sel_group(r) == (*group[:3], 1)] if group[3] != 1 else []
         lines += _select_section([r for r in sel_rows if sel_group(r) == group], by,
-                                 list(norm_rows.values()), default=group[0] == default_norm, one_round=one_round)
+                                 list(norm_rows.values()), default=group[0] == default_norm)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -863,6 +872,8 @@ SELECT_LABEL = {
     "mlp_bc_es_holdout": "MLP-BC, early-stopped (holdout)",
     "mcnn_interp_rollout": "**MCNN k-NN variant (rollout selection)**",
     "mcnn_interp_holdout": "MCNN k-NN variant (holdout selection)",
+    # raced jobs only (--val-rounds > 1): the choice of the race's first round alone, on the same networks
+    "mcnn_interp_rollout1": "MCNN k-NN variant (rollout selection, first round only)",
 }
 
 
@@ -928,13 +939,11 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
     return text
 
 
-def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True,
-                    one_round: list[dict] = ()) -> list[str]:
+def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
     ``norm_rows`` (the ``norms`` grid) add MLP-BC at other input normalizations; the targets compare the variant
-    with the strongest MLP-BC of each cell, whatever its normalization. ``one_round``: for a section whose rollout
-    choice was raced (``--val-rounds``), the same grid's rows with one round, compared cell by cell.
+    with the strongest MLP-BC of each cell, whatever its normalization.
     """
     cells, by = _group(sel)
     norm_by: dict = {}
@@ -1011,7 +1020,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     lines += _loo_search_note((c, key, rs) for (c, key), (_, rs) in results.items())
     lines += ["", *_choice_stability(by, cells)]
     if rounds != 1:
-        lines += _race_against_one_round(by, cells, one_round)
+        lines += _race_against_one_round(by, cells)
     lines += ["", "### Targets (reported whichever way they fall)", ""]
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
     if (de10, "mlp_bc") in results and default:
@@ -1110,24 +1119,24 @@ def _candidate(chosen: dict) -> str:
     return f"k={chosen['k']},lamda={chosen['lamda']:g}"
 
 
-def _race_against_one_round(by: dict, cells: list[str], one_round: list[dict]) -> list[str]:
-    """The raced rollout choice against the one-round choice of the same cells (same networks, same eval seeds)."""
-    _, ob = _group(one_round) if one_round else ([], {})
+def _race_against_one_round(by: dict, cells: list[str]) -> list[str]:
+    """The raced rollout choice against its first round's choice (same job: same networks, same eval seeds)."""
     out = []
     for c in cells:
-        rs, base = by.get((c, "mcnn_interp_rollout"), []), ob.get((c, "mcnn_interp_rollout"), [])
+        rs, base = by.get((c, "mcnn_interp_rollout"), []), by.get((c, "mcnn_interp_rollout1"), [])
         if not rs or not base:
             continue
         race = rs[0].get("validation_race") or {}
         played = sum(race.get("episodes", {}).values())
+        first = len(race.get("episodes", {})) * rs[0].get("val_episodes", 10) * len(rs)
         diff, se = _paired(rs, base)
         out.append(f"{' '.join(_cell_name(json.loads(c)))}: {_candidate(rs[0]['chosen'])} against "
-                   f"{_candidate(base[0]['chosen'])}, {_fmt(diff)} ± {_fmt(se)} (paired), {race.get('rounds')} rounds, "
-                   f"{played} validation episodes played against {sum(len(r['validation_variant']) for r in base) * base[0].get('val_episodes', 10)}")
+                   f"{_candidate(base[0]['chosen'])}, {_fmt(diff)} ± {_fmt(se)}; {race.get('rounds')} rounds, "
+                   f"{played} validation episodes against {first} for one round")
     if not out:
         return []
-    return ["- The race against one round (the same cells' rows without `--val-rounds`: the same trained networks "
-            "and eval seeds, so only the choice differs): " + "; ".join(out) + "."]
+    return ["- The race against its first round alone (the choice one round of the same evidence makes, scored on "
+            "the same networks and eval seeds; paired difference raced - first round): " + "; ".join(out) + "."]
 
 
 def _targets(cells, summary, by) -> list[str]:

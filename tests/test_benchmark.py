@@ -256,6 +256,13 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     assert race["rounds"] in (1, 2) and set(race["episodes"]) == set(variant["pooled_validation"])
     second = [c for c, n in race["episodes"].items() if n == 2 * 2]  # 2 seeds x 2 rounds
     assert set(second) == {c for c in race["episodes"] if c not in race["dropped"]} or race["rounds"] == 1
+    (first,) = [r for r in rows if r["method"] == "mcnn_interp_rollout1" and r["seed"] == 0]
+    pooled = race["first_round"]  # the choice the first round alone makes, scored beside the raced one
+    cands = list(pooled)
+    assert utils.candidate_key(first["chosen"]["k"], first["chosen"]["lamda"]) == max(
+        cands, key=lambda c: (pooled[c], -cands.index(c)))
+    if first["chosen"] == variant["chosen"]:
+        assert first["normalized_per_episode"] == variant["normalized_per_episode"]
     firsts = [benchmark.VAL_SEED + s * benchmark.VAL_SEED_STRIDE for s in (0, 1)]
     validation = {s for s in seen if s >= benchmark.VAL_SEED}
     assert validation == set(firsts) | ({f + 1 for f in firsts} if race["rounds"] == 2 else set())

@@ -52,6 +52,8 @@ def test_the_race_plays_only_candidates_in_it_and_chooses_the_best_of_those_left
         assert info["means"][c] == pytest.approx(sum(scores) / len(scores))
     if info["rounds"] < rounds:  # stopped early: one candidate left
         assert len(left) == 1
+    for c in cands:  # the first round's evidence is kept whatever happens later
+        assert info["first_round_means"][c] == pytest.approx(sum(table[(c, 0)]) / per_round)
 
 
 @settings(max_examples=40, deadline=None)
@@ -64,6 +66,7 @@ def test_one_round_is_the_plain_best_mean(offsets, per_round, seed, higher):
     means = {c: sum(table[(c, 0)]) / per_round for c in range(len(offsets))}
     assert choice == choose_candidate(means, higher_is_better=higher)
     assert info["dropped"] == {} and info["rounds"] == 1
+    assert info["first_round_means"] == pytest.approx(means) and info["means"] == pytest.approx(means)
 
 
 @settings(max_examples=40, deadline=None)

@@ -335,8 +335,9 @@ def race_candidates(
 
     Returns:
         The chosen candidate and the evidence: ``means`` (over each candidate's episodes), ``episodes`` (how many
-        each was scored on), ``dropped`` (the round after which each eliminated candidate left) and ``rounds``
-        (the rounds run).
+        each was scored on), ``dropped`` (the round after which each eliminated candidate left), ``rounds``
+        (the rounds run) and ``first_round_means`` (every candidate's mean over the first round alone: the
+        evidence of a one-round choice).
 
     Raises:
         ValueError: with no candidates, ``rounds < 1``, ``z`` not a positive finite number, or when
@@ -375,6 +376,8 @@ def race_candidates(
             raise ValueError(f"race_candidates: round {r} scored the candidates on different numbers of episodes "
                              f"({sorted(counts)}); every candidate of a round must play the same episodes.")
         played = r + 1
+        if r == 0:
+            first = {c: sum(v) / len(v) for c, v in scores.items()}
         mean = {c: sign * sum(scores[c]) / len(scores[c]) for c in alive}
         leader = max(alive, key=lambda c: (mean[c], -order[c]))
         if r == rounds - 1:
@@ -394,5 +397,5 @@ def race_candidates(
     mean = {c: sum(scores[c]) / len(scores[c]) for c in alive}
     choice = max(alive, key=lambda c: (sign * mean[c], -order[c]))
     info = {"means": {c: sum(v) / len(v) for c, v in scores.items()}, "episodes": {c: len(v) for c, v in scores.items()},
-            "dropped": dropped, "rounds": played}
+            "dropped": dropped, "rounds": played, "first_round_means": first}
     return choice, info

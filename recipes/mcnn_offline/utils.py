@@ -1216,7 +1216,8 @@ def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str,
 
     Returns:
         The chosen ``{"k", "lamda"}`` and the evidence: ``validation_variant`` (each candidate's mean over all
-        its episodes), ``per_seed`` (the same per policy), ``episodes``, ``dropped`` and ``rounds``.
+        its episodes), ``per_seed`` (the same per policy), ``episodes``, ``dropped``, ``rounds`` and
+        ``first_round`` (the pooled means of the first round alone).
     """
     from torchrl_mcnn.selection import race_candidates
 
@@ -1264,7 +1265,8 @@ def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str,
                 _set_lamda(p, NETWORK_ONLY)
     chosen = parse_candidate(key)
     info = {"validation_variant": race["means"], "episodes": race["episodes"], "dropped": race["dropped"],
-            "rounds": race["rounds"], "per_seed": [{c: float(np.mean(v)) for c, v in t.items()} for t in per_seed]}
+            "rounds": race["rounds"], "first_round": race["first_round_means"],
+            "per_seed": [{c: float(np.mean(v)) for c, v in t.items()} for t in per_seed]}
     return chosen, info
 
 
