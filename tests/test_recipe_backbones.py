@@ -66,6 +66,25 @@ def test_every_backbone_method_runs_end_to_end(datasets_path, tmp_path, method):
             assert saved["w_eval_mean"] == 1.0 and saved["w_eval_gt_05"] == 1.0
 
 
+def test_a_backbone_variant_races_its_candidates_over_later_validation_episodes(datasets_path, tmp_path, monkeypatch):
+    """select.val_rounds for a backbone (BeT: its window env serves every candidate): round r plays validation seed
+    val_seed + r (one episode a round); the eval seeds only for the final score."""
+    cfg = _cfg(tmp_path, "bet_interp", checkpoint={"interval": 0, "resume": False})
+    cfg["select"].update(val_rounds=2)
+    seeds = []
+    real = utils.run_eval
+    monkeypatch.setattr(utils, "run_eval", lambda p, ds, n, seed, **kw: (seeds.append(seed), real(p, ds, n, seed,
+                                                                                                    **kw))[1])
+    saved = train.run(cfg)["selection"]
+    race = saved["validation_race"]
+    assert set(race["episodes"]) == set(saved["validation_variant"]) == {"k=1,lamda=0", "k=1,lamda=1e+09",
+                                                                          "k=10,lamda=0"}
+    assert all(n == race["dropped"].get(c, race["rounds"] - 1) + 1 for c, n in race["episodes"].items())
+    val = cfg["select"]["val_seed"]
+    assert set(seeds) - {1000} <= {val, val + 1} and seeds[-1] == 1000
+    assert seeds.count(val + 1) == (race["rounds"] == 2) * (3 - len(race["dropped"]))
+
+
 def _holdout_run(tmp_path, method: str, monkeypatch):
     """A recipe run with select.mode=holdout (3 folds); returns its config, final.json and the seeds evaluated."""
     cfg = _cfg(tmp_path, method, checkpoint={"interval": 0, "resume": False})
