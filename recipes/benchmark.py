@@ -175,8 +175,9 @@ def _jobs(args) -> list[dict]:
     rounds = getattr(args, "val_rounds", 1)
     if rounds < 1:
         raise SystemExit(f"--val-rounds {rounds}: pass 1 (no race) or more rounds")
-    if rounds != 1 and args.grid != "select":
-        raise SystemExit(f"--val-rounds {rounds} is a setting of the select grid, not of --grid {args.grid}")
+    if rounds != 1 and args.grid not in ("select", "backbones"):
+        raise SystemExit(f"--val-rounds {rounds} is a setting of the select and backbones grids (their variants' "
+                         f"rollout choice), not of --grid {args.grid}")
     jobs = []
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
     for grid in grids:
@@ -1617,6 +1618,8 @@ def _backbone_jobs(args, cell: dict, episodes: int) -> list[dict]:
                 steps = args.diffusion_steps or args.steps
                 if args.diffusion_lr is not None:
                     over["optim.lr"] = args.diffusion_lr
+            if method in BACKBONE_VARIANT_METHODS and getattr(args, "val_rounds", 1) != 1:  # raced (k, lambda)
+                over["select.val_rounds"] = args.val_rounds
             if method in BACKBONE_VARIANT_METHODS and args.backbone_ks and list(args.backbone_ks) != [1]:
                 if any(k < 1 for k in args.backbone_ks):
                     raise ValueError(f"--backbone-ks must be positive integers, got {args.backbone_ks}.")
@@ -1711,13 +1714,10 @@ def _score_backbone(method: str, policy, ds, cfg: dict, job: dict, snapshots, va
 
     variant = method in utils.INTERP_BACKBONE_METHODS
     last_extra = {}
-    if variant:  # the last step's network, lambda chosen on the validation seeds
-        table = utils.rollout_variant_table(policy, ds, cfg)
-        from torchrl_mcnn.selection import choose_candidate
-
-        chosen = utils.parse_candidate(choose_candidate(table, higher_is_better=True))
+    if variant:  # the last step's network, lambda chosen on the validation seeds (raced with --val-rounds)
+        chosen, evidence = utils.choose_variant_by_rollout(policy, ds, cfg)
         last_policy = utils.backbone_variant(policy, ds, cfg, lamda=chosen["lamda"], k=chosen["k"])
-        last_extra = {"lamda": chosen["lamda"], "k": chosen["k"], "validation_variant": table}
+        last_extra = {"lamda": chosen["lamda"], "k": chosen["k"], **evidence}
     else:
         last_policy = policy
     result, diag = utils.run_eval(last_policy, ds, job["episodes"], EVAL_SEED)

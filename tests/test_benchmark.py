@@ -280,8 +280,17 @@ def test_select_jobs_race_only_when_asked_and_refuse_rounds_that_overlap_or_do_n
         benchmark._jobs(parse([*cell, "--val-rounds", "101"]))
     with pytest.raises(SystemExit, match="--val-rounds 0: pass 1"):
         benchmark._jobs(parse([*cell, "--val-rounds", "0"]))
-    with pytest.raises(SystemExit, match="--val-rounds 2 is a setting of the select grid, not of --grid norms"):
+    with pytest.raises(SystemExit, match="--val-rounds 2 is a setting of the select and backbones grids .* not of --grid norms"):
         benchmark._jobs(parse(["--grid", "norms", "--val-rounds", "2"]))
+    # the backbones grid: only the variants race (their keys say so); the backbones' own rows keep their keys
+    bb = ["--grid", "backbones", "--tasks", "pen-expert", "--num-episodes", "10", "--seeds", "0",
+          "--methods", "diffusion_bc", "diffusion_bc_interp"]
+    plain = {j["method"]: j for j in benchmark._jobs(parse(bb))}
+    raced = {j["method"]: j for j in benchmark._jobs(parse([*bb, "--val-rounds", "3"]))}
+    assert raced["diffusion_bc"]["key"] == plain["diffusion_bc"]["key"]
+    assert raced["diffusion_bc_interp"]["overrides"] == {**plain["diffusion_bc_interp"]["overrides"],
+                                                         "select.val_rounds": 3}
+    assert benchmark._backbone_cfg(raced["diffusion_bc_interp"])["select"]["val_rounds"] == 3
 
 
 def test_select_cell_with_the_auto_criterion_decides_once_per_cell(datasets_path, monkeypatch):

@@ -1204,6 +1204,24 @@ def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, A
     return table
 
 
+def choose_variant_by_rollout(policy, ds: Dataset, cfg: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, Any]]:
+    """The variant's ``(k, lambda)`` around ``policy``'s network, chosen on the validation seeds (``select.val_seed``).
+
+    One round (``select.val_rounds`` 1): the best of :func:`rollout_variant_table`. More: the race of
+    :func:`rollout_variant_race`. Returns the choice and the evidence (``validation_variant``, and
+    ``validation_race`` for a race).
+    """
+    from torchrl_mcnn.selection import choose_candidate
+
+    sel = cfg["select"]
+    if int(sel.get("val_rounds") or 1) > 1:
+        chosen, race = rollout_variant_race([policy], ds, cfg, [int(sel["val_seed"])])
+        table = race.pop("validation_variant")
+        return chosen, {"validation_variant": table, "validation_race": {k: v for k, v in race.items() if k != "per_seed"}}
+    table = rollout_variant_table(policy, ds, cfg)
+    return parse_candidate(choose_candidate(table, higher_is_better=True)), {"validation_variant": table}
+
+
 def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str, Any],
                          val_seeds: Sequence[int]) -> tuple[dict[str, float], dict[str, Any]]:
     """The variant's ``(k, lambda)`` chosen by a race on validation rollouts, pooled over ``policies``.
@@ -1711,15 +1729,9 @@ def select_policy(method: str, policy: MLPBCActor, ds: Dataset, cfg: Mapping[str
     if chosen["step"] in steps:
         snapshots.load(chosen["step"], policy)
     if method in ("mcnn_interp", *INTERP_BACKBONE_METHODS) and mode == "rollout":
-        if int(sel.get("val_rounds") or 1) > 1:  # a race over the validation episodes (select.val_rounds)
-            kl, race = rollout_variant_race([policy], ds, cfg, [int(sel["val_seed"])])
-            info["validation_variant"] = race.pop("validation_variant")
-            info["validation_race"] = {k: v for k, v in race.items() if k != "per_seed"}
-            chosen.update(kl)
-        else:
-            table = rollout_variant_table(policy, ds, cfg)
-            info["validation_variant"] = table
-            chosen.update(parse_candidate(choose_candidate(table, higher_is_better=True)))
+        kl, evidence = choose_variant_by_rollout(policy, ds, cfg)
+        info.update(evidence)
+        chosen.update(kl)
     if method in INTERP_BACKBONE_METHODS:
         policy = backbone_variant(policy, ds, cfg, lamda=chosen["lamda"], k=chosen["k"])
     elif method == "mcnn_interp":
