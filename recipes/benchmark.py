@@ -390,7 +390,6 @@ def run_select_cell(job: dict) -> list[dict]:
     temperature = float(cfg["interp"]["temperature"])
     for seed in seeds:
         d = per_seed[seed]
-        t1 = time.perf_counter()
         policy, snaps = d["policy"], d["snaps"]
         base = {"grid": job["grid"], "cell": job["cell"], "seed": seed, "episodes": job["episodes"], "steps": job["steps"],
                 "n_train": int(ds.obs.shape[0]), "n_episodes_data": ds.num_episodes,
@@ -402,11 +401,15 @@ def run_select_cell(job: dict) -> list[dict]:
                 **({"holdout_criterion": criterion, "holdout_criterion_used": used,
                     "model_one_step_error": model_errors} if criterion != "action_error" else {})}
 
-        def emit(method, actor, base=base, seed=seed, d=d, t1=t1, **extra):
+        def emit(method, actor, base=base, seed=seed, d=d, **extra):
+            t = time.perf_counter()
             r, diag = utils.run_eval(actor, ds, job["episodes"], EVAL_SEED)
+            # "seconds": this row's share of the job (a fifth of the seed's training and selection, and its own
+            # eval), so that the shares sum to the job's time (rows cached before "seconds_share" count every
+            # earlier eval of their seed again)
             rows.append({**base, "key": job["key"] + f"+{method}+seed{seed}", "job_key": job["key"], "method": method,
-                         **utils.summarize(r),
-                         **diag, **extra, "seconds": d["seconds"] / 5 + time.perf_counter() - t1})
+                         **utils.summarize(r), **diag, **extra, "seconds_share": True,
+                         "seconds": d["seconds"] / 5 + time.perf_counter() - t})
 
         snaps.load(job["steps"], policy)
         emit("mlp_bc", policy, history=d["history"])
@@ -419,7 +422,7 @@ def run_select_cell(job: dict) -> list[dict]:
         if race:  # the choice the race's first round alone makes, on the same network and eval seeds
             if one_round_choice == rollout_choice:  # the same actor: its eval is the row above, not run twice
                 rows.append({**rows[-1], "key": job["key"] + f"+mcnn_interp_rollout1+seed{seed}",
-                             "method": "mcnn_interp_rollout1", "chosen": one_round_choice})
+                             "method": "mcnn_interp_rollout1", "chosen": one_round_choice, "seconds": 0.0})
             else:
                 emit("mcnn_interp_rollout1", utils.make_variant(policy, ds.obs, ds.act, k=one_round_choice["k"],
                                                                 lamda=one_round_choice["lamda"],
@@ -547,7 +550,11 @@ def _stats(rows: list[dict]) -> dict:
 
 
 def _job_minutes(rows: list[dict]) -> str:
-    """Worker-minutes per grid. An MLP-BC job also makes the variant row, whose ``seconds`` include the training."""
+    """Worker-minutes per grid. An MLP-BC job also makes the variant row, whose ``seconds`` include the training.
+
+    Select rows cached before ``seconds_share`` count their seed's earlier evals again (up to about twice the job's
+    time); the report says how many of its select minutes come from such rows.
+    """
     by_key = {r["key"]: r for r in rows}  # a run shared by several ablation tables is cached once per table
     total: dict[str, float] = {}
     for r in by_key.values():
@@ -556,7 +563,12 @@ def _job_minutes(rows: list[dict]) -> str:
         bc = by_key.get(r["key"].removesuffix("+interp")) if r["key"].endswith("+interp") else None
         t = r["seconds"] + (bc["seconds"] - bc["train_seconds"] if bc else 0.0)
         total[r["grid"]] = total.get(r["grid"], 0.0) + t
-    return ", ".join(f"{g} {t / 60:.0f}" for g, t in total.items())
+        if r["grid"] == "select" and not r.get("seconds_share"):
+            total["_old_select"] = total.get("_old_select", 0.0) + t
+    old = total.pop("_old_select", 0.0)
+    return ", ".join(f"{g} {t / 60:.0f}" + (f" ({old / 60:.0f} of them from rows that count their seed's earlier evals "
+                                            "again, an overcount of up to 2x)" if g == "select" and old else "")
+                     for g, t in total.items())
 
 
 def _mean(rows, key):

@@ -854,3 +854,14 @@ def test_a_variant_missing_1nn_says_what_1nn_scored_on_its_validation_seeds():
     door_targets = "\n".join(benchmark._backbones_section(door, [])).split("### Targets", 1)[1]
     assert "**met**" in door_targets and "1-NN scored" not in door_targets
     assert benchmark._nn1_on_validation([{"val_episodes": 20}], "last") is None
+
+
+def test_job_minutes_sum_the_row_shares_and_name_the_select_rows_that_overcount():
+    def row(key, grid, seconds, **extra):
+        return {"key": key, "grid": grid, "seconds": seconds, **extra}
+
+    rows = [row("a", "norms", 120.0), row("s1", "select", 60.0, seconds_share=True),
+            row("s2", "select", 120.0, seconds_share=True), row("old", "select", 300.0)]
+    text = benchmark._job_minutes(rows)
+    assert text.startswith("norms 2, select 8 (5 of them from rows that count their seed's earlier evals again")
+    assert benchmark._job_minutes(rows[:3]) == "norms 2, select 3"
