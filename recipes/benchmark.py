@@ -397,7 +397,7 @@ def run_select_cell(job: dict) -> list[dict]:
                 **({"input_norm_chosen": d["input_norm"], "input_norm_heldout_mse": d["norm_choice"]["heldout_mse"]}
                    if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
-                "val_episodes": job["val_episodes"], **_search_record(ds),
+                "val_episodes": job["val_episodes"], "val_rounds": rounds, **_search_record(ds),
                 **({"holdout_criterion": criterion, "holdout_criterion_used": used,
                     "model_one_step_error": model_errors} if criterion != "action_error" else {})}
 
@@ -816,7 +816,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
     def sel_group(r):
         return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
-                r.get("val_rounds", 1))
+                _val_rounds(r))
 
     # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
     # (one per cell, seed and normalization: they do not depend on the validation scheme)
@@ -952,6 +952,11 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
     return text
 
 
+def _val_rounds(row: dict) -> int:
+    """The rounds of a select row's raced rollout choice (1: no race), read from its job's key."""
+    return int(row.get("val_rounds") or json.loads(row.get("job_key") or "{}").get("val_rounds") or 1)
+
+
 def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
@@ -969,7 +974,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     first = sel[0]
     scheme = first.get("val_scheme", "shared")
     criterion = first.get("holdout_criterion", "action_error")
-    rounds = first.get("val_rounds", 1)
+    rounds = _val_rounds(first)
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         "" if default else f"; network input {own_norm}, not the recipe's default") + (
         "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + (
@@ -1107,14 +1112,15 @@ def _choice_stability(by: dict, cells: list[str]) -> list[str]:
             continue
         n += 1
         chosen = _candidate(rs[0]["chosen"])
-        cands = list(rs[0]["validation_variant"])
+        dropped = (rs[0].get("validation_race") or {}).get("dropped", {})  # a race: the candidates still in it
+        cands = [k for k in rs[0]["validation_variant"] if k not in dropped]
         alt = []
         for r in rs:
             rest = [o["validation_variant"] for o in rs if o is not r]
             pooled = {k: float(np.mean([t[k] for t in rest])) for k in cands}
             alt.append(max(cands, key=lambda k: (pooled[k], -cands.index(k))))
         pooled = rs[0]["pooled_validation"]
-        lead = pooled[chosen] - max((v for k, v in pooled.items() if k != chosen), default=math.nan)
+        lead = pooled[chosen] - max((pooled[k] for k in cands if k != chosen), default=math.nan)
         if all(a == chosen for a in alt):
             same += 1
         else:
@@ -1123,7 +1129,9 @@ def _choice_stability(by: dict, cells: list[str]) -> list[str]:
     if not n:
         return []
     return [f"- Stability of the rollout choice: with one training seed's validation episodes left out in turn, the "
-            f"other seeds' pooled evidence makes the same (k, lambda) choice in **{same} of {n}** cells."
+            f"other seeds' pooled evidence makes the same (k, lambda) choice in **{same} of {n}** cells"
+            + (" (a raced choice: among the candidates the race kept)" if any(
+                (r.get("validation_race") or {}) for rs in by.values() for r in rs[:1]) else "") + "."
             + (f" Where it moves (the choice, its pooled lead over the next candidate, and the choices without seed "
                f"0, 1, 2): {'; '.join(moved)}." if moved else "")]
 

@@ -263,6 +263,13 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
         cands, key=lambda c: (pooled[c], -cands.index(c)))
     if first["chosen"] == variant["chosen"]:
         assert first["normalized_per_episode"] == variant["normalized_per_episode"]
+    # the report keeps raced rows apart (by their job's key: rows written before "val_rounds" joined them too)
+    assert {benchmark._val_rounds(r) for r in rows} == {2}
+    assert benchmark._val_rounds({**variant, "val_rounds": None}) == 2
+    assert benchmark._val_rounds({"job_key": json.dumps({"grid": "select"})}) == 1
+    report = benchmark._select_section(rows, {})
+    assert "the rollout choice raced over up to 2 rounds" in report[0] and "--val-rounds 2" in report[2]
+    assert any(line.startswith("- The race against its first round alone") for line in report)
     firsts = [benchmark.VAL_SEED + s * benchmark.VAL_SEED_STRIDE for s in (0, 1)]
     validation = {s for s in seen if s >= benchmark.VAL_SEED}
     assert validation == set(firsts) | ({f + 1 for f in firsts} if race["rounds"] == 2 else set())
@@ -865,3 +872,26 @@ def test_job_minutes_sum_the_row_shares_and_name_the_select_rows_that_overcount(
     text = benchmark._job_minutes(rows)
     assert text.startswith("norms 2, select 8 (5 of them from rows that count their seed's earlier evals again")
     assert benchmark._job_minutes(rows[:3]) == "norms 2, select 3"
+
+
+def test_choice_stability_redoes_the_pooled_choice_without_each_seed():
+    cell = {"task": "door-expert", "num_episodes": 10}
+
+    def row(seed, table, chosen, race=None):
+        pooled = {"k=1,lamda=0": 0.0, "k=1,lamda=1": 0.0}
+        return {"grid": "select", "cell": cell, "seed": seed, "method": "mcnn_interp_rollout", "chosen": chosen,
+                "validation_variant": table, "pooled_validation": pooled | {"k=1,lamda=1": 1.5},
+                "normalized_per_episode": [1.0], **({"validation_race": race} if race else {})}
+
+    a, b = {"k": 1, "lamda": 1.0}, "k=1,lamda=1"
+    # seed 2 alone prefers lambda 0: without seed 0 or seed 1 the choice moves to it; without seed 2 it stays
+    tables = [{"k=1,lamda=0": 10.0, b: 14.0}, {"k=1,lamda=0": 10.0, b: 14.0}, {"k=1,lamda=0": 20.0, b: 10.0}]
+    cells, by = benchmark._group([row(s, t, a) for s, t in enumerate(tables)])
+    (line,) = benchmark._choice_stability(by, cells)
+    assert "**0 of 1** cells" in line
+    assert "door-expert 10 demos (k=1,lamda=1, lead 1.5: k=1,lamda=0, k=1,lamda=0, k=1,lamda=1)" in line
+    # a race: candidates it dropped are not chosen again
+    race = {"dropped": {"k=1,lamda=0": 0}}
+    cells, by = benchmark._group([row(s, t, a, race) for s, t in enumerate(tables)])
+    (line,) = benchmark._choice_stability(by, cells)
+    assert "**1 of 1** cells (a raced choice" in line
