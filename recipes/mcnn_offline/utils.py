@@ -1185,23 +1185,12 @@ def rollout_scores(policy, ds: Dataset, cfg: Mapping[str, Any], env=None) -> flo
 def rollout_variant_table(bc_actor: MLPBCActor, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
     """Validation-rollout score of every variant candidate around ``bc_actor``'s (current) network.
 
-    For a backbone (diffusion, BeT) the candidates are the ``k = 1`` ones (see :func:`backbone_variant`).
+    For a backbone (diffusion, BeT) the candidates are built by :func:`backbone_variant`. This is one round of
+    :func:`rollout_variant_race` on ``select.val_seed``: one variant per ``k``, the lambdas only change its
+    blend's ``lamda``.
     """
-    if not isinstance(bc_actor, MLPBCActor):
-        return backbone_variant_table(bc_actor, ds, cfg)
-    table = {}
-    temperature = float(cfg["interp"]["temperature"])
-    env = make_env(ds.task)
-    try:
-        actors: dict[int, MCNNActor] = {}
-        for k, lam in variant_candidates(cfg):
-            if k not in actors:  # one actor per k; the lambdas only change blend.lamda
-                actors[k] = make_variant(bc_actor, ds.obs, ds.act, k=k, lamda=lam, temperature=temperature)
-            actors[k].blend.lamda = lam
-            table[candidate_key(k, lam)] = rollout_scores(actors[k], ds, cfg, env=env)
-    finally:
-        env.close()
-    return table
+    _, race = rollout_variant_race([bc_actor], ds, cfg, [int(cfg["select"]["val_seed"])], rounds=1)
+    return race["per_seed"][0]
 
 
 def choose_variant_by_rollout(policy, ds: Dataset, cfg: Mapping[str, Any]) -> tuple[dict[str, float], dict[str, Any]]:
@@ -1222,15 +1211,15 @@ def choose_variant_by_rollout(policy, ds: Dataset, cfg: Mapping[str, Any]) -> tu
     return parse_candidate(choose_candidate(table, higher_is_better=True)), {"validation_variant": table}
 
 
-def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str, Any],
-                         val_seeds: Sequence[int]) -> tuple[dict[str, float], dict[str, Any]]:
+def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str, Any], val_seeds: Sequence[int],
+                         rounds: int | None = None) -> tuple[dict[str, float], dict[str, Any]]:
     """The variant's ``(k, lambda)`` chosen by a race on validation rollouts, pooled over ``policies``.
 
     ``policies`` are trained networks (MLP-BC, or a backbone: see :func:`backbone_variant`), one per training
     seed, each validated on its own episodes: round ``r`` plays seeds ``val_seeds[i] + r * select.val_episodes``
     onwards, ``select.val_episodes`` of them, for policy ``i`` and every candidate still in the race
-    (:func:`torchrl_mcnn.selection.race_candidates`, ``select.val_rounds`` rounds at most, ``select.race_z``).
-    With one round this is :func:`rollout_variant_table` (pooled) and its best candidate.
+    (:func:`torchrl_mcnn.selection.race_candidates`, ``rounds`` (default ``select.val_rounds``) rounds at most,
+    ``select.race_z``). With one round it scores every candidate once: :func:`rollout_variant_table`, pooled.
 
     Returns:
         The chosen ``{"k", "lamda"}`` and the evidence: ``validation_variant`` (each candidate's mean over all
@@ -1240,7 +1229,8 @@ def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str,
     from torchrl_mcnn.selection import race_candidates
 
     sel = cfg["select"]
-    n, rounds, z = int(sel["val_episodes"]), int(sel.get("val_rounds") or 1), float(sel.get("race_z", 2.0))
+    n, z = int(sel["val_episodes"]), float(sel.get("race_z", 2.0))
+    rounds = int(sel.get("val_rounds") or 1) if rounds is None else int(rounds)
     if len(val_seeds) != len(policies):
         raise ValueError(f"rollout_variant_race: {len(policies)} policies but {len(val_seeds)} validation seeds.")
     temperature = float(cfg["interp"]["temperature"])
@@ -1947,7 +1937,7 @@ def _set_lamda(actor, lamda: float) -> None:
 def all_points_bank(ds: Dataset):
     """Every point of ``ds`` a memory, actions inside the env's bounds: the bank of the backbone variants.
 
-    Built once per dataset by the callers that try several ``k`` (:func:`backbone_variant_table`, holdout
+    Built once per dataset by the callers that try several ``k`` (:func:`rollout_variant_race`, holdout
     scoring) and shared by the variants: one copy of the points and one search structure, not one per ``k``.
     """
     from torchrl_mcnn.memories.bank import MemoryBank
@@ -2019,31 +2009,6 @@ def _diffusion_with_k(policy, cfg: Mapping[str, Any], *, k: int, lamda: float, t
     _set_lamda(variant, lamda)
     variant.eval()
     return variant
-
-
-def backbone_variant_table(policy, ds: Dataset, cfg: Mapping[str, Any]) -> dict[str, float]:
-    """Validation-rollout score of each variant candidate (``interp.ks`` x ``interp.lambdas``) around a backbone.
-
-    One variant per ``k``; the lambdas only change its blend's ``lamda``.
-    """
-    table = {}
-    variants: dict[int, Any] = {}
-    env = None
-    bank = None if _is_mcnn_diffusion(policy) else all_points_bank(ds)
-    try:
-        for k, lam in variant_candidates(cfg):
-            if k not in variants:
-                variants[k] = backbone_variant(policy, ds, cfg, lamda=lam, k=k, bank=bank)
-                if env is None:
-                    env = make_policy_env(variants[k], ds.task)
-            _set_lamda(variants[k], lam)
-            table[candidate_key(k, lam)] = rollout_scores(variants[k], ds, cfg, env=env)
-    finally:
-        if env is not None:
-            env.close()
-        if any(v is policy for v in variants.values()):
-            _set_lamda(policy, NETWORK_ONLY)
-    return table
 
 
 BACKBONE_DIR = Path(__file__).resolve().parent / "backbone"
