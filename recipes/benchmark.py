@@ -1105,12 +1105,13 @@ def _race_text(rounds: int, episodes: int) -> str:
 def _choice_stability(by: dict, cells: list[str]) -> list[str]:
     """How stable the rollout choice of (k, lambda) is: the choice made again with each training seed's validation
     evidence left out in turn (the pooled means of the other seeds), and the chosen candidate's lead."""
-    same, moved, n = 0, [], 0
+    same, moved, n, seeds = 0, [], 0, set()
     for c in cells:
         rs = sorted(by.get((c, "mcnn_interp_rollout"), []), key=lambda r: r["seed"])
         if len(rs) < 2 or not all(r.get("validation_variant") for r in rs):
             continue
         n += 1
+        seeds.update(r["seed"] for r in rs)
         chosen = _candidate(rs[0]["chosen"])
         dropped = (rs[0].get("validation_race") or {}).get("dropped", {})  # a race: the candidates still in it
         cands = [k for k in rs[0]["validation_variant"] if k not in dropped]
@@ -1133,7 +1134,7 @@ def _choice_stability(by: dict, cells: list[str]) -> list[str]:
             + (" (a raced choice: among the candidates the race kept)" if any(
                 (r.get("validation_race") or {}) for rs in by.values() for r in rs[:1]) else "") + "."
             + (f" Where it moves (the choice, its pooled lead over the next candidate, and the choices without seed "
-               f"0, 1, 2): {'; '.join(moved)}." if moved else "")]
+               f"{', '.join(map(str, sorted(seeds)))}): {'; '.join(moved)}." if moved else "")]
 
 
 def _candidate(chosen: dict) -> str:
