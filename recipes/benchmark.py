@@ -168,13 +168,19 @@ def _eval_episodes(args, task: str) -> int:
 
 
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
-_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key", "val_rounds")
+_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key", "val_rounds", "action_horizon")
 
 
 def _jobs(args) -> list[dict]:
     rounds = getattr(args, "val_rounds", 1)
     if rounds < 1:
         raise SystemExit(f"--val-rounds {rounds}: pass 1 (no race) or more rounds")
+    horizon = getattr(args, "action_horizon", 1)
+    if horizon < 1:
+        raise SystemExit(f"--action-horizon {horizon}: pass 1 (one action a prediction) or more")
+    if horizon != 1 and args.grid != "select":
+        raise SystemExit(f"--action-horizon {horizon} is a setting of the select grid (its MLP-BC network, variant "
+                         f"and memories learn action chunks), not of --grid {args.grid}")
     if rounds != 1 and args.grid not in ("select", "backbones"):
         raise SystemExit(f"--val-rounds {rounds} is a setting of the select and backbones grids (their variants' "
                          f"rollout choice), not of --grid {args.grid}")
@@ -195,7 +201,8 @@ def _jobs(args) -> list[dict]:
                                  overrides={} if criterion == "action_error" else {"select.criterion": criterion},
                                  input_norm=None if norm == "isotropic" else norm,
                                  val_scheme=None if args.val_seeds == "shared" else args.val_seeds,
-                                 val_rounds=None if rounds == 1 else rounds))
+                                 val_rounds=None if rounds == 1 else rounds,
+                                 action_horizon=None if horizon == 1 else horizon))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
                 jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, label=norm,
@@ -263,7 +270,7 @@ _DATA_CACHE: dict = {}
 def _dataset(cfg):
     import utils
 
-    key = (cfg["task"], cfg.get("num_episodes"), cfg.get("num_steps"))
+    key = (cfg["task"], cfg.get("num_episodes"), cfg.get("num_steps"), cfg["network"].get("action_horizon", 1))
     if key not in _DATA_CACHE:
         _DATA_CACHE.clear()
         _DATA_CACHE[key] = utils.make_dataset(cfg)
@@ -284,6 +291,7 @@ def _select_cfg(job: dict) -> dict:
     cfg["select"].update(val_episodes=job["val_episodes"], val_seed=VAL_SEED, interval=job["select_interval"],
                          val_rounds=job.get("val_rounds") or 1)
     cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
+    cfg["network"]["action_horizon"] = job.get("action_horizon") or 1
     for k, v in job["overrides"].items():
         _set(cfg, k, v)
     return cfg
@@ -398,6 +406,7 @@ def run_select_cell(job: dict) -> list[dict]:
                    if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
                 "val_episodes": job["val_episodes"], "val_rounds": rounds, **_search_record(ds),
+                "action_horizon": ds.action_horizon,
                 **({"holdout_criterion": criterion, "holdout_criterion_used": used,
                     "model_one_step_error": model_errors} if criterion != "action_error" else {})}
 
@@ -816,17 +825,19 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
     def sel_group(r):
         return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
-                _val_rounds(r))
+                _val_rounds(r), _action_horizon(r))
 
     # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
     # (one per cell, seed and normalization: they do not depend on the validation scheme)
     norm_rows = {}
-    for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"]:
+    # (a chunked network, --action-horizon, is another policy: its rows stay in its own section)
+    for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"
+                                                           and _action_horizon(r) == 1]:
         norm_rows.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
                              {**r, "input_norm": r.get("input_norm", "isotropic")})
     for group in sorted({sel_group(r) for r in sel_rows},
                         key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2],
-                                       g[3])):
+                                       g[3], g[4])):
         lines += _select_section([r for r in sel_rows if sel_group(r) == group], by,
                                  list(norm_rows.values()), default=group[0] == default_norm)
     lines += _peer_section(PEER_CACHE, default_norm)
@@ -952,6 +963,11 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
     return text
 
 
+def _action_horizon(row: dict) -> int:
+    """The actions per prediction of a select row's network and memories (1: no chunks), read from its job's key."""
+    return int(row.get("action_horizon") or json.loads(row.get("job_key") or "{}").get("action_horizon") or 1)
+
+
 def _val_rounds(row: dict) -> int:
     """The rounds of a select row's raced rollout choice (1: no race), read from its job's key."""
     return int(row.get("val_rounds") or json.loads(row.get("job_key") or "{}").get("val_rounds") or 1)
@@ -975,11 +991,13 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     scheme = first.get("val_scheme", "shared")
     criterion = first.get("holdout_criterion", "action_error")
     rounds = _val_rounds(first)
+    horizon = _action_horizon(first)
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         "" if default else f"; network input {own_norm}, not the recipe's default") + (
         "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + (
         "" if criterion == "action_error" else f"; holdout criterion `{criterion}`") + (
-        "" if rounds == 1 else f"; the rollout choice raced over up to {rounds} rounds") + ")"
+        "" if rounds == 1 else f"; the rollout choice raced over up to {rounds} rounds") + (
+        "" if horizon == 1 else f"; actions in chunks of {horizon}, ACT's temporal ensemble") + ")"
     if scheme == "per_seed":
         val_text = (f"validation seeds of training seed s from {VAL_SEED} + {VAL_SEED_STRIDE} s, so the pooled evidence "
                     "holds distinct episodes for every seed")
@@ -991,6 +1009,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              f"--val-episodes {first.get('val_episodes', 10)}"
              + ("" if criterion == "action_error" else f" --holdout-criterion {criterion}")
              + ("" if rounds == 1 else f" --val-rounds {rounds}")
+             + ("" if horizon == 1 else f" --action-horizon {horizon}")
              + " --workers 2` (one job per cell, "
              "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
              f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
@@ -1429,6 +1448,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="select grid: the variant's (k, lambda) race over up to this many rounds of --val-episodes "
                         "per seed, candidates clearly worse than the leader leaving after each (the recipe's "
                         "select.val_rounds; 1: one round, the plain best pooled mean)")
+    p.add_argument("--action-horizon", type=int, default=1,
+                   help="select grid: the network and the memories predict the next H actions, executed with ACT's "
+                        "temporal ensemble (the recipe's network.action_horizon; 1: one action)")
     p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
     p.add_argument("--val-seeds", default="per_seed", choices=["per_seed", "shared"],
                    help="select grid: each training seed validates on its own episode seeds (per_seed) or all on "

@@ -65,6 +65,9 @@ oversample:               # mlp_bc_oversample: the rebuttal baseline
 network:
   num_cells: [256, 256]
   input_norm: none        # the network's input: none | zscore | zscore_clip | isotropic | auto (chosen by held-out action error); memories are searched z-scored
+  action_horizon: 1       # H: every prediction (and memory) holds the next H actions, executed with ACT's temporal
+                          # ensemble (mlp, mcnn and the non-parametric methods; 1: one action, no ensemble)
+  ensemble_decay: 0.01    # the ensemble's m: a prediction made j steps ago weighs exp(m j) (ACT's 0.01)
 
 optim:
   lr: 3.0e-4

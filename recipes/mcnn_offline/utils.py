@@ -7,6 +7,7 @@ piece from the config, and ``train.py`` reads top to bottom.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -29,12 +30,13 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.objectives import BCLoss
 
 from torchrl_mcnn import MCNNActor, MCNNLoss, MemoryTransform, MLPBCActor, NearestNeighborActor, VINNActor
-from torchrl_mcnn.data import build_dataset, load_minari_tensordict
+from torchrl_mcnn.data import action_chunks, build_dataset, load_minari_tensordict
 from torchrl_mcnn.data.loading import check_device, load_minari_dataset
 from torchrl_mcnn.data.registry import DATASETS
 from torchrl_mcnn.envs.factory import make_env
 from torchrl_mcnn.evaluation import EvalResult, evaluate
 from torchrl_mcnn.memories.builders import build_memories
+from torchrl_mcnn.modules.chunking import ActionChunkPolicy, TemporalEnsemble
 from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 from torchrl_mcnn.modules.trust_region import TrustRegionActor
 from torchrl_mcnn.selection import HOLDOUT_CRITERIA, SELECTION_MODES
@@ -145,6 +147,7 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
             raise ValueError(f"Config key 'network.input_norm' is {norm!r}; use one of {', '.join(INPUT_NORMS)} "
                              "or 'auto' (chosen by held-out action error).")
     _validate_backbone(cfg, method)
+    _validate_action_horizon(cfg, method)
     if method in SELECTED_METHODS and cfg.get("select") is not None:
         mode = _get(cfg, "select.mode")
         if mode not in SELECTION_MODES:
@@ -191,6 +194,30 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
                 raise ValueError(f"Config key 'interp.lambdas' must be a list of finite numbers >= 0, got {lambdas!r}.")
     _check_device(cfg.get("device", "cpu"))
     _check_search(cfg)
+
+
+#: the methods that learn (or remember) action chunks, network.action_horizon > 1: every MLP and non-parametric one
+CHUNKED_METHODS = MLP_METHODS + NONPARAMETRIC_METHODS
+
+
+def _validate_action_horizon(cfg: Mapping[str, Any], method: str) -> None:
+    """``network.action_horizon`` (int >= 1) and ``network.ensemble_decay`` (finite, >= 0), and where H > 1 works."""
+    net = cfg.get("network") or {}
+    if net.get("action_horizon") is not None:
+        _check_int(cfg, "network.action_horizon", minimum=1, what=" (actions per prediction; 1: no chunks)")
+    decay = net.get("ensemble_decay", 0.01)
+    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not math.isfinite(decay) or decay < 0:
+        raise ValueError(f"Config key 'network.ensemble_decay' must be a finite number >= 0 (the temporal "
+                         f"ensemble's m; ACT's 0.01), got {decay!r}.")
+    if action_horizon(cfg) == 1:
+        return
+    if method not in CHUNKED_METHODS:
+        raise ValueError(f"Config key 'network.action_horizon' is {action_horizon(cfg)}, but {method} does not take "
+                         f"action chunks; use network.action_horizon=1, or one of {', '.join(CHUNKED_METHODS)}.")
+    select = cfg.get("select") or {}
+    if select.get("mode") == "holdout" and select.get("criterion", "action_error") != "action_error":
+        raise ValueError(f"Config key 'select.criterion' is {select['criterion']!r}, but its dynamics model steps "
+                         "one action at a time: with network.action_horizon > 1 use select.criterion=action_error.")
 
 
 def search_backend(cfg: Mapping[str, Any]) -> str:
@@ -394,6 +421,13 @@ class Dataset:
     num_episodes: int
     eval_search: str = "exact"  # the memory search of every rollout (run_eval); training always searches exactly
     eval_search_options: dict = field(default_factory=dict)  # search.target_recall, search.warmup_queries
+    action_horizon: int = 1  # network.action_horizon: each row's "action" is its next H actions, flattened
+    ensemble_decay: float = 0.01  # network.ensemble_decay: the temporal ensemble's m at evaluation (H > 1)
+
+    @property
+    def action_dim(self) -> int:
+        """The env's action dimension ``A`` (the data's ``"action"`` holds ``H * A`` for a chunked recipe)."""
+        return self.act.shape[-1] // self.action_horizon
 
     @property
     def obs(self) -> torch.Tensor:
@@ -561,8 +595,18 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     ref_max = meta.get("ref_max_score", task.ref_max_score)
     n_ep = int(td["episode"].unique().numel())
     logger.info("data: %s, %d transitions in %d episodes", dataset_id, td.shape[0], n_ep)
-    return Dataset(name, task, td.select("observation", "action", "episode"), ref_min, ref_max, n_ep,
-                   eval_search=search_backend(cfg), eval_search_options=search_options(cfg))
+    td = td.select("observation", "action", "episode")
+    horizon, decay = action_horizon(cfg), float((cfg.get("network") or {}).get("ensemble_decay", 0.01))
+    if horizon > 1:  # every method then learns (and remembers) chunks; run_eval adds the temporal ensemble
+        td["action"] = action_chunks(td["action"], td["episode"], horizon).flatten(1)
+        logger.info("actions: chunks of the next %d actions (%d values a row)", horizon, td["action"].shape[-1])
+    return Dataset(name, task, td, ref_min, ref_max, n_ep, eval_search=search_backend(cfg),
+                   eval_search_options=search_options(cfg), action_horizon=horizon, ensemble_decay=decay)
+
+
+def action_horizon(cfg: Mapping[str, Any]) -> int:
+    """``network.action_horizon`` (1 when unset): the number of future actions each prediction holds."""
+    return int((cfg.get("network") or {}).get("action_horizon", 1) or 1)
 
 
 # ----------------------------------------------------------------------------- policies
@@ -575,13 +619,16 @@ def _action_bounds(ds: Dataset) -> tuple[torch.Tensor, torch.Tensor]:
         env_obs = tuple(env.observation_spec["observation"].shape)
     finally:
         env.close()
-    for what, env_shape, data in (("observation", env_obs, ds.obs), ("action", tuple(low.shape), ds.act)):
-        if env_shape != tuple(data.shape[1:]):
+    data_act = ds.act.shape[1:-1] + (ds.action_dim,)
+    for what, env_shape, data_shape in (("observation", env_obs, ds.obs.shape[1:]), ("action", tuple(low.shape),
+                                                                                   data_act)):
+        if env_shape != tuple(data_shape):
             raise ValueError(
-                f"Dataset {ds.name!r} has {what}s of shape {tuple(data.shape[1:])}, but its evaluation env "
+                f"Dataset {ds.name!r} has {what}s of shape {tuple(data_shape)}, but its evaluation env "
                 f"{ds.task.env_id!r} has {what}s of shape {env_shape}: the dataset was not recorded in this env."
             )
-    return low, high
+    # a chunked recipe's actions are H actions in a row: the same bounds for each
+    return low.repeat(ds.action_horizon), high.repeat(ds.action_horizon)
 
 
 def make_policy(method: str, ds: Dataset, cfg: Mapping[str, Any], seed: int):
@@ -716,9 +763,14 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
     wrapped = isinstance(policy, TrustRegionActor) and isinstance(policy.actor, MCNNActor)  # its rollouts: the
     # trained MCNN actor's memory keys (the anchor writes none)
     want = diagnostics and (isinstance(policy, MCNNActor) or is_backbone_memory_actor(policy) or wrapped)
-    own_env = env is None and needs_window_env(policy)
+    own_env = env is None and (needs_window_env(policy) or ds.action_horizon > 1)
     if own_env:
-        env = make_policy_env(policy, ds.task)
+        env = make_eval_env(policy, ds)
+    if ds.action_horizon > 1:  # the chunked actor's rollouts: one action a step from its overlapping chunks
+        if ("ensemble", "sum") not in env.observation_spec.keys(True, True):
+            raise ValueError("run_eval: a chunked recipe (network.action_horizon > 1) needs the temporal ensemble's "
+                             "state in the env: build it with make_eval_env(policy, ds), or pass env=None.")
+        policy = ActionChunkPolicy(policy, ds.action_horizon, ds.action_dim, ds.ensemble_decay)
     reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
     try:
         with evaluation_search(policy, ds.eval_search, ds.eval_search_options):
@@ -1248,7 +1300,7 @@ def rollout_variant_race(policies: Sequence[Any], ds: Dataset, cfg: Mapping[str,
                     shared["bank"] = all_points_bank(ds)  # one copy of the points for every seed and k
                 variants[(i, k)] = backbone_variant(p, ds, cfg, lamda=lam, k=k, bank=shared["bank"])
             if shared["env"] is None:
-                shared["env"] = make_policy_env(variants[(i, k)], ds.task)
+                shared["env"] = make_eval_env(variants[(i, k)], ds)
         _set_lamda(variants[(i, k)], lam)
         return variants[(i, k)]
 
@@ -1364,7 +1416,8 @@ def _holdout_folds(ds: Dataset, cfg: Mapping[str, Any], seed: int):
     cap = sel.get("holdout_max_rows")
     folds = leave_episodes_out(episodes, int(sel["folds"]), seed=seed)  # fewer when there are fewer episodes
     for f, (train, held) in enumerate(folds):
-        sub = Dataset(ds.name, ds.task, ds.data[train], ds.ref_min, ds.ref_max, int(episodes[train].unique().numel()))
+        sub = dataclasses.replace(ds, data=ds.data[train], num_episodes=int(episodes[train].unique().numel()),
+                                  eval_search="exact", eval_search_options={})
         rows = held.nonzero().squeeze(-1)
         if cap is not None and rows.numel() > int(cap):
             pick = torch.randperm(rows.numel(), generator=torch.Generator().manual_seed(seed * 100 + f))[: int(cap)]
@@ -1890,6 +1943,14 @@ def make_policy_env(policy, task):
         from torchrl_mcnn.modules.bet import make_bet_env_transform
 
         env.append_transform(make_bet_env_transform(_unwrap(policy).window))
+    return env
+
+
+def make_eval_env(policy, ds: Dataset):
+    """:func:`make_policy_env` for ``ds``'s rollouts: with the temporal ensemble's primer for a chunked recipe."""
+    env = make_policy_env(policy, ds.task)
+    if ds.action_horizon > 1:
+        env.append_transform(TemporalEnsemble(ds.action_horizon, ds.action_dim).make_tensordict_primer())
     return env
 
 

@@ -13,6 +13,7 @@ Examples:
 
 from __future__ import annotations
 
+from torchrl_mcnn.data.chunks import action_chunks
 from torchrl_mcnn.data.flatten import flatten_obs_dict, obs_key_order
 from torchrl_mcnn.data.loading import load_minari_dataset, load_minari_replay_buffer, load_minari_tensordict
 from torchrl_mcnn.data.pointmaze import PointMazePlanner, build_pointmaze_dataset
@@ -23,6 +24,7 @@ __all__ = [
     "DATASETS",
     "EpisodeWindows",
     "PointMazePlanner",
+    "action_chunks",
     "build_dataset",
     "build_pointmaze_dataset",
     "flatten_obs_dict",

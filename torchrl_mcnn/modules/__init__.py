@@ -12,11 +12,14 @@
 * :mod:`~torchrl_mcnn.modules.wrapper`: :class:`MCNNPolicyWrapper` (memories around any trained policy's action);
 * :mod:`~torchrl_mcnn.modules.trust_region`: :class:`TrustRegionActor` (the action within a radius of a frozen
   snapshot: offline-to-online fine-tuning of a deterministic actor);
+* :mod:`~torchrl_mcnn.modules.chunking`: :class:`TemporalEnsemble` and :class:`ActionChunkPolicy` (action chunks
+  executed with ACT's temporal ensemble, around any actor);
 * :mod:`~torchrl_mcnn.modules.dynamics`: :class:`DynamicsModel` fitted on demonstrations, for the closed-loop
   holdout criterion of :mod:`~torchrl_mcnn.selection`.
 """
 
 from torchrl_mcnn.modules.bet import BeTActor, MCNNBeTActor, fit_action_bins, make_bet_env_transform
+from torchrl_mcnn.modules.chunking import ActionChunkPolicy, TemporalEnsemble
 from torchrl_mcnn.modules.diffusion import (
     DDPMSchedule,
     DiffusionDenoiser,
@@ -65,6 +68,8 @@ __all__ = [
     "share_memories",
     "TrustRegionActor",
     "MCNNPolicyWrapper",
+    "ActionChunkPolicy",
+    "TemporalEnsemble",
     "DynamicsModel",
     "fit_dynamics_model",
     "one_step_error",
