@@ -821,25 +821,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             )
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
-    # one section per network input normalization the select grid ran with, the recipe's default first
-    # (and per validation-seed scheme, the per-seed scheme first: the shared one is the grid's first design)
-    def sel_group(r):
-        return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
-                _val_rounds(r), _action_horizon(r))
-
-    # MLP-BC at every normalization measured: the norms grid's rows and the select grid's own last-step rows
-    # (one per cell, seed and normalization: they do not depend on the validation scheme)
-    norm_rows = {}
-    # (a chunked network, --action-horizon, is another policy: its rows stay in its own section)
-    for r in [r for r in rows if r["grid"] == "norms"] + [r for r in sel_rows if r["method"] == "mlp_bc"
-                                                           and _action_horizon(r) == 1]:
-        norm_rows.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
-                             {**r, "input_norm": r.get("input_norm", "isotropic")})
-    for group in sorted({sel_group(r) for r in sel_rows},
-                        key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2],
-                                       g[3], g[4])):
-        lines += _select_section([r for r in sel_rows if sel_group(r) == group], by,
-                                 list(norm_rows.values()), default=group[0] == default_norm)
+    norm_rows = _baseline_norm_rows(rows)
+    for group, members in _select_groups(sel_rows, default_norm):
+        lines += _select_section(members, by, norm_rows, default=group[0] == default_norm)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -961,6 +945,32 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
         text += (" (per cell, the criterion used and the models' mean held-out one-step error: "
                  + "; ".join(f"{c}: {u}, {e:.3f}" for c, (u, e) in sorted(used.items())) + ")")
     return text
+
+
+def _select_groups(sel_rows: list[dict], default_norm: str) -> list[tuple[tuple, list[dict]]]:
+    """The select grid's sections: one per network input normalization, validation-seed scheme, holdout criterion,
+    race and action horizon, the recipe's default first (and the per-seed scheme first: the shared one is the grid's
+    first design)."""
+    def group(r):
+        return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
+                _val_rounds(r), _action_horizon(r))
+
+    order = sorted({group(r) for r in sel_rows},
+                   key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2], g[3],
+                                  g[4]))
+    return [(g, [r for r in sel_rows if group(r) == g]) for g in order]
+
+
+def _baseline_norm_rows(rows: list[dict]) -> list[dict]:
+    """MLP-BC at every input normalization measured, one row per cell, seed and normalization: the norms grid's rows
+    and the select grid's own last-step rows (they do not depend on the validation scheme). A chunked network
+    (``--action-horizon``) is another policy: its rows stay in its own section."""
+    out = {}
+    for r in [r for r in rows if r["grid"] == "norms"] + [r for r in rows if r["grid"] == "select"
+                                                           and r["method"] == "mlp_bc" and _action_horizon(r) == 1]:
+        out.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
+                       {**r, "input_norm": r.get("input_norm", "isotropic")})
+    return list(out.values())
 
 
 def _action_horizon(row: dict) -> int:

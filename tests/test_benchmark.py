@@ -895,3 +895,27 @@ def test_choice_stability_redoes_the_pooled_choice_without_each_seed():
     cells, by = benchmark._group([row(s, t, a, race) for s, t in enumerate(tables)])
     (line,) = benchmark._choice_stability(by, cells)
     assert "**1 of 1** cells (a raced choice" in line
+
+
+def test_select_jobs_take_an_action_horizon_and_the_report_keeps_chunked_rows_apart():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
+    plain, chunked = benchmark._jobs(parse(cell))[0], benchmark._jobs(parse([*cell, "--action-horizon", "8"]))[0]
+    assert "action_horizon" not in plain["key"] and '"action_horizon": 8' in chunked["key"]  # old keys stay valid
+    assert benchmark._select_cfg(chunked)["network"]["action_horizon"] == 8
+    assert benchmark._select_cfg(plain)["network"]["action_horizon"] == 1
+    with pytest.raises(SystemExit, match="--action-horizon 0: pass 1"):
+        benchmark._jobs(parse([*cell, "--action-horizon", "0"]))
+    with pytest.raises(SystemExit, match="--action-horizon 4 is a setting of the select grid .* not of --grid norms"):
+        benchmark._jobs(parse(["--grid", "norms", "--action-horizon", "4"]))
+    # a chunked row is read from its job's key, and its MLP-BC is not taken for the unchunked baseline's
+    row = {"job_key": chunked["key"]}
+    assert benchmark._action_horizon(row) == 8 and benchmark._action_horizon({"job_key": plain["key"]}) == 1
+    cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
+    base = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc")
+    rows = [dict(base, key="a", job_key=plain["key"], normalized_mean=2.0),
+            dict(base, key="b", job_key=chunked["key"], normalized_mean=9.0)]
+    groups = benchmark._select_groups(rows, "none")
+    assert [g[-1] for g, _ in groups] == [1, 8] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
+    assert [r["key"] for r in benchmark._baseline_norm_rows(rows)] == ["a"]
+    assert [r["key"] for r in benchmark._baseline_norm_rows(rows[::-1])] == ["a"]  # whichever comes first

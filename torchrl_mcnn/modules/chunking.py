@@ -100,11 +100,11 @@ class TemporalEnsemble(TensorDictModuleBase):
                     "ensemble.make_tensordict_primer() to the env, or start from zeros of shape "
                     f"(*batch, {h}, {a}) and (*batch, {h})."
                 )
-        chunk = tensordict.get(in_key)
-        if chunk.shape[-1] == h * a and chunk.shape[-2:] != (h, a):
+        chunk, nb = tensordict.get(in_key), tensordict.batch_dims
+        if chunk.ndim == nb + 1 and chunk.shape[-1] == h * a:  # flattened, as the actors write it
             chunk = chunk.unflatten(-1, (h, a))
         batch = chunk.shape[:-2]
-        if chunk.shape[-2:] != (h, a):
+        if chunk.ndim != nb + 2 or chunk.shape[-2:] != (h, a):
             raise ValueError(
                 f"TemporalEnsemble: {in_key!r} has shape {tuple(chunk.shape)}; expected (*batch, {h * a}) or "
                 f"(*batch, {h}, {a}) for horizon {h} and action_dim {a}."

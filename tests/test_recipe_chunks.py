@@ -1,0 +1,132 @@
+"""The recipe's action chunks (network.action_horizon): data, bounds, evaluation with the ensemble, errors."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "mcnn_offline"
+sys.path.insert(0, str(RECIPE))
+import train  # noqa: E402
+import utils  # noqa: E402
+
+from torchrl_mcnn.data import action_chunks, load_minari_tensordict  # noqa: E402
+from torchrl_mcnn.modules.chunking import ActionChunkPolicy  # noqa: E402
+
+
+def _cfg(tmp_path, method="mcnn_interp", horizon=3, **over):
+    cfg = yaml.safe_load((RECIPE / "config.yaml").read_text())
+    cfg.pop("hydra")
+    cfg.update(
+        task="door-human", run_dir=str(tmp_path / "run"), progress=False, num_episodes=4, method=method,
+        optim={"lr": 3e-4, "batch_size": 64, "steps": 40},
+        eval={"interval": 0, "episodes": 1, "seed": 1000, "final_episodes": 2},
+        checkpoint={"interval": 0, "resume": False},
+        logger={"backend": "", "exp_name": "t"},
+    )
+    cfg["select"].update(interval=20, val_episodes=1, folds=2)
+    cfg["interp"].update(ks=[1, 3], lambdas=[0.0, 1e9])
+    cfg["network"]["action_horizon"] = horizon
+    cfg.update(over)
+    return cfg
+
+
+def test_the_data_holds_each_rows_next_actions_and_the_bounds_repeat(datasets_path, tmp_path):
+    ds = utils.make_dataset(_cfg(tmp_path, horizon=4))
+    raw = load_minari_tensordict("mcnn/door/human-v0", num_episodes=4)
+    assert ds.action_horizon == 4 and ds.action_dim == 28 and ds.act.shape == (raw.shape[0], 4 * 28)
+    assert torch.equal(ds.act, action_chunks(raw["action"], raw["episode"], 4).flatten(1))
+    low, high = utils._action_bounds(ds)
+    assert low.shape == (4 * 28,) and torch.equal(low.reshape(4, 28), low[:28].expand(4, 28))
+    plain = utils.make_dataset(_cfg(tmp_path, horizon=1))  # the default: the data as loaded
+    assert plain.action_horizon == 1 and torch.equal(plain.act, raw["action"])
+
+
+def test_chunked_1nn_plays_the_demonstrated_actions_through_the_ensemble(datasets_path, tmp_path):
+    """At a demonstrated state, chunked 1-NN predicts that state's own next actions; the rollout runs the ensemble."""
+    ds = utils.make_dataset(_cfg(tmp_path, method="nn1", horizon=3))
+    policy, _, _ = utils.make_policy("nn1", ds, _cfg(tmp_path, method="nn1"), seed=0)
+    td = policy(TensorDict({"observation": ds.obs[:5]}, [5]))
+    assert torch.equal(td["action"], ds.act[:5])  # the 84-value chunk of each row
+    seen = []
+    real = utils.evaluate
+
+    def spy(p, *a, **k):
+        seen.append((p, k["env"]))
+        return real(p, *a, **k)
+
+    utils.evaluate = spy
+    try:
+        result, _ = utils.run_eval(policy, ds, 2, 1000)
+    finally:
+        utils.evaluate = real
+    (wrapped, env), = seen
+    assert isinstance(wrapped, ActionChunkPolicy) and wrapped.actor is policy and wrapped.horizon == 3
+    assert ("ensemble", "sum") in env.observation_spec.keys(True, True)  # the primer, on the env run_eval built
+    assert result.episodes == 2
+
+
+def test_a_shared_env_without_the_primer_is_refused(datasets_path, tmp_path):
+    ds = utils.make_dataset(_cfg(tmp_path, method="nn1", horizon=2))
+    policy, _, _ = utils.make_policy("nn1", ds, _cfg(tmp_path, method="nn1"), seed=0)
+    env = utils.make_env(ds.task)
+    try:
+        with pytest.raises(ValueError, match="needs the temporal ensemble's state in the env: build it with "
+                                             "make_eval_env"):
+            utils.run_eval(policy, ds, 1, 1000, env=env)
+    finally:
+        env.close()
+    env = utils.make_eval_env(policy, ds)
+    try:
+        assert utils.run_eval(policy, ds, 1, 1000, env=env)[0].episodes == 1
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("mode", ["rollout", "holdout"])
+def test_the_variant_trains_selects_and_scores_on_chunks(datasets_path, tmp_path, mode):
+    cfg = _cfg(tmp_path, horizon=3)
+    cfg["select"]["mode"] = mode
+    final = train.run(cfg)
+    chosen = final["selection"]["chosen"]
+    assert chosen["step"] in (20, 40) and chosen["k"] in (1, 3)
+    assert final["episodes"] == 2
+    if mode == "holdout":  # the held-out error of the chunk each candidate predicts: 2 steps x 2 ks x 2 lambdas
+        errors = final["selection"]["holdout_errors"]
+        assert len(errors) == 2 * 2 * 2
+        for step in (20, 40):  # lambda 1e9 is the network alone, whatever k is
+            assert errors[utils.candidate_key(1, 1e9, step)] == errors[utils.candidate_key(3, 1e9, step)]
+
+
+@pytest.mark.parametrize(
+    ("over", "message"),
+    [
+        ({"network.action_horizon": 0}, "'network.action_horizon' must be a positive integer"),
+        ({"network.action_horizon": 2.5}, "'network.action_horizon' must be a positive integer"),
+        ({"network.ensemble_decay": -0.1}, "'network.ensemble_decay' must be a finite number >= 0"),
+        ({"network.ensemble_decay": float("nan")}, "'network.ensemble_decay' must be a finite number >= 0"),
+        ({"select.mode": "holdout", "select.criterion": "closed_loop"},
+         "its dynamics model steps one action at a time"),
+    ],
+)
+def test_action_horizon_config_errors(tmp_path, over, message):
+    cfg = _cfg(tmp_path, horizon=4)
+    for key, value in over.items():
+        section, name = key.split(".")
+        cfg[section][name] = value
+    with pytest.raises(ValueError, match=message):
+        utils.validate_config(cfg)
+
+
+def test_a_backbone_method_refuses_chunks(tmp_path):
+    cfg = _cfg(tmp_path, method="diffusion_bc", horizon=4)
+    utils.apply_backbone(cfg, "diffusion")
+    with pytest.raises(ValueError, match="diffusion_bc does not take action chunks; use network.action_horizon=1"):
+        utils.validate_config(cfg)
+    cfg["network"]["action_horizon"] = 1
+    utils.validate_config(cfg)
