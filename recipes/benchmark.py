@@ -824,6 +824,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     norm_rows = _baseline_norm_rows(rows)
     for group, members in _select_groups(sel_rows, default_norm):
         lines += _select_section(members, by, norm_rows, default=group[0] == default_norm)
+    lines += _horizon_choice_section(sel_rows)
     lines += _peer_section(PEER_CACHE, default_norm)
     lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
@@ -959,6 +960,47 @@ def _select_groups(sel_rows: list[dict], default_norm: str) -> list[tuple[tuple,
                    key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2], g[3],
                                   g[4]))
     return [(g, [r for r in sel_rows if group(r) == g]) for g in order]
+
+
+def _pooled_best(row: dict) -> float:
+    """The best pooled validation score among a rollout-variant row's candidates (what its choice was worth there)."""
+    pooled = row.get("pooled_validation") or {}
+    return max(pooled.values()) if pooled else math.nan
+
+
+def _horizon_choice_section(sel_rows: list[dict]) -> list[str]:
+    """The action horizon chosen per cell on the validation seeds: the rollout variant of each horizon run (one round,
+    the same normalization and validation scheme), the horizon whose best pooled validation score is higher (a tie:
+    the shorter). Only the validation evidence chooses; the eval seeds score the choice."""
+    variants = [r for r in sel_rows if r["method"] == "mcnn_interp_rollout" and _val_rounds(r) == 1
+                and r.get("holdout_criterion", "action_error") == "action_error"]
+    setting = {}
+    for r in variants:
+        setting.setdefault((json.dumps(r["cell"], sort_keys=True), r.get("input_norm", "isotropic"),
+                            r.get("val_scheme", "shared")), {}).setdefault(_action_horizon(r), []).append(r)
+    compared = {k: v for k, v in setting.items() if len(v) > 1 and 1 in v}
+    if not compared:
+        return []
+    lines = ["## The action horizon chosen on the validation seeds (select grid, rollout variant)", "",
+             "Per cell, the rollout variant of each action horizon run (`--action-horizon`; 1: one action a "
+             "prediction) was chosen on pooled validation episodes; the horizon whose chosen candidate scored higher "
+             "there is the choice (a tie: the shorter), and the eval seeds only score it. Rows of other horizons were "
+             "trained in other sessions, possibly on another machine (see `docs/analysis.md`).", "",
+             "| cell | input | horizon: best pooled validation | horizon: eval (per-seed means) | chosen | chosen - H 1, "
+             "paired |", "|---|---|---|---|---|---|"]
+    for (cell, norm, scheme), by_h in sorted(compared.items()):
+        seeds = set.intersection(*({r["seed"] for r in rs} for rs in by_h.values()))
+        by_h = {h: sorted([r for r in rs if r["seed"] in seeds], key=lambda r: r["seed"]) for h, rs in by_h.items()}
+        val = {h: float(np.mean([_pooled_best(r) for r in rs])) for h, rs in by_h.items()}  # pooled: equal per seed
+        chosen = max(sorted(val), key=lambda h: val[h])
+        diff, se = _paired(by_h[chosen], by_h[1])
+        lines.append(
+            f"| {' '.join(_cell_name(json.loads(cell)))} | {norm}, {scheme} | "
+            + "; ".join(f"{h}: {_fmt(val[h])}" for h in sorted(val)) + " | "
+            + "; ".join(f"{h}: {_fmt(_stats(rs)['mean'])} ({', '.join(_fmt(x) for x in _stats(rs)['per_seed'])})"
+                        for h, rs in sorted(by_h.items())) + f" | {chosen} | "
+            + ("0.0" if chosen == 1 else f"{_fmt(diff)} ± {_fmt(se)}") + " |")
+    return [*lines, ""]
 
 
 def _baseline_norm_rows(rows: list[dict]) -> list[dict]:

@@ -919,3 +919,23 @@ def test_select_jobs_take_an_action_horizon_and_the_report_keeps_chunked_rows_ap
     assert [g[-1] for g, _ in groups] == [1, 8] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
     assert [r["key"] for r in benchmark._baseline_norm_rows(rows)] == ["a"]
     assert [r["key"] for r in benchmark._baseline_norm_rows(rows[::-1])] == ["a"]  # whichever comes first
+
+
+@pytest.mark.parametrize(("val8", "chosen"), [(5.0, 8), (3.0, 1), (2.0, 1)])
+def test_the_horizon_is_chosen_on_pooled_validation_never_on_the_eval_scores(val8, chosen):
+    cell = {"task": "door-human", "num_episodes": None, "num_steps": None}
+    chunked = json.dumps({"grid": "select", "action_horizon": 8})
+
+    def row(seed, horizon, val, scores):
+        return dict(grid="select", cell=cell, input_norm="none", val_scheme="per_seed", method="mcnn_interp_rollout",
+                    seed=seed, job_key=chunked if horizon == 8 else json.dumps({"grid": "select"}),
+                    pooled_validation={"k=1,lamda=0": val - 1, "k=1,lamda=1": val}, normalized_per_episode=scores,
+                    normalized_mean=float(np.mean(scores)), success_rate=0.0, seconds=1.0, steps=10)
+    # H 1 scores higher on the eval seeds; only the validation evidence may choose
+    rows = [row(s, 1, 3.0, [10.0 + s, 12.0]) for s in (0, 1)] + [row(s, 8, val8, [4.0, 6.0 + s]) for s in (0, 1)]
+    lines = benchmark._horizon_choice_section(rows)
+    (table_row,) = [x for x in lines if x.startswith("| door-human")]
+    cells = [c.strip() for c in table_row.split("|")[1:-1]]
+    assert cells[2] == f"1: 3.0; 8: {val8:.1f}" and cells[4] == str(chosen)
+    assert cells[5] == ("0.0" if chosen == 1 else "-6.0 ± 0.4")
+    assert benchmark._horizon_choice_section([r for r in rows if benchmark._action_horizon(r) == 8]) == []
