@@ -1080,7 +1080,11 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              f"seed is then scored on the eval seeds from {EVAL_SEED}. 1-NN, VINN and the z-scored MLP-BC rows are the "
              "main grid's (same data, same eval seeds); MLP-BC rows at other input normalizations are the `norms` grid's "
              "(`python recipes/benchmark.py --grid norms --norms none`) or the select grid's at that normalization "
-             "(same seeds and eval seeds).", "",
+             "(same seeds and eval seeds)."
+             + ("" if horizon == 1 else
+                f" Here the network (its last-step and early-stopped rows, and the variant's memories) predicts the next "
+                f"{horizon} actions, played with ACT's temporal ensemble (`network.action_horizon={horizon}`); the "
+                "1-NN, VINN and other-normalization MLP-BC rows are the one-action baselines."), "",
              f"Cells done: **{len(cells)} of {len(planned)}**." + (f" Not run yet: {', '.join(missing)}." if missing else ""),
              "", "| task | data | method | score ± se | per-seed means | success | chosen (k, lambda, step) |",
              "|---|---|---|---|---|---|---|"]
@@ -2066,7 +2070,7 @@ def _rerun_section(main: list[dict], bb: list[dict], reruns: list[dict] | None =
     return lines + [""]
 
 
-def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> list[str]:
+def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: list[dict]) -> list[str]:
     """The backbone tables: one per network input normalization (the recipe default first), and within it one
     per BeT bin setting other than the official one (argmax bins, another K; see :func:`bet_variant`). 1-NN
     trains nothing: it joins every table that has its cell; TorchRL's DiffusionActor reads no normalization: it
@@ -2093,7 +2097,7 @@ def _backbone_sections(bb: list[dict], main: list[dict], norm_rows: dict) -> lis
                        and (official or r["method"] == "nn1")]
             section += trained
             lines += _backbones_section(
-                section, main, mlp_rows=[r for r in norm_rows.values() if r["input_norm"] == norm],
+                section, main, mlp_rows=[r for r in norm_rows if r["input_norm"] == norm],
                 title_suffix=suffix + ("" if official else _bet_variant_title(variant)),
                 methods=BACKBONE_GRID_METHODS if official else BET_GRID_METHODS)
     return lines
