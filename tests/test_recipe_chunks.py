@@ -130,3 +130,14 @@ def test_a_backbone_method_refuses_chunks(tmp_path):
         utils.validate_config(cfg)
     cfg["network"]["action_horizon"] = 1
     utils.validate_config(cfg)
+
+
+def test_the_paper_mcnn_remembers_chunks_and_returns_them_at_its_memories(datasets_path, tmp_path):
+    cfg = _cfg(tmp_path, method="mcnn", horizon=2)
+    ds = utils.make_dataset(cfg)
+    policy, loss, bank = utils.make_policy("mcnn", ds, cfg, seed=0)
+    assert bank.actions.shape[-1] == 2 * 28  # each memory holds its state's next 2 demonstrated actions
+    rows = [int((ds.obs == s).all(-1).nonzero()[0]) for s in bank.observations[:4]]  # memories are dataset points
+    td = policy(TensorDict({"observation": bank.observations[:4]}, [4]))
+    assert torch.allclose(td["action"], ds.act[rows], atol=1e-5)  # w = 1 at a memory: its chunk, whatever g says
+    assert torch.isfinite(utils.loss_total(loss(utils.make_replay_buffer(ds, cfg, "mcnn", bank).sample())))
