@@ -141,3 +141,5 @@ def test_the_paper_mcnn_remembers_chunks_and_returns_them_at_its_memories(datase
     td = policy(TensorDict({"observation": bank.observations[:4]}, [4]))
     assert torch.allclose(td["action"], ds.act[rows], atol=1e-5)  # w = 1 at a memory: its chunk, whatever g says
     assert torch.isfinite(utils.loss_total(loss(utils.make_replay_buffer(ds, cfg, "mcnn", bank).sample())))
+    _, diag = utils.run_eval(policy, ds, 1, 1000)  # the memory figures of the actor itself, under the ensemble
+    assert {"w_train_mean", "w_eval_mean", "raw_beyond_clip_train"} <= set(diag)

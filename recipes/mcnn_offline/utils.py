@@ -766,16 +766,17 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
     own_env = env is None and (needs_window_env(policy) or ds.action_horizon > 1)
     if own_env:
         env = make_eval_env(policy, ds)
+    played = policy  # what the rollouts run; the diagnostics below read the actor itself
     if ds.action_horizon > 1:  # the chunked actor's rollouts: one action a step from its overlapping chunks
         if ("ensemble", "sum") not in env.observation_spec.keys(True, True):
             raise ValueError("run_eval: a chunked recipe (network.action_horizon > 1) needs the temporal ensemble's "
                              "state in the env: build it with make_eval_env(policy, ds), or pass env=None.")
-        policy = ActionChunkPolicy(policy, ds.action_horizon, ds.action_dim, ds.ensemble_decay)
+        played = ActionChunkPolicy(policy, ds.action_horizon, ds.action_dim, ds.ensemble_decay)
     reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
     try:
         with evaluation_search(policy, ds.eval_search, ds.eval_search_options):
             result = evaluate(
-                policy, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
+                played, ds.task, episodes=episodes, seed=seed, ref_min=ds.ref_min, ref_max=ds.ref_max, env=env,
                 return_rollouts=want,
             )
     finally:
