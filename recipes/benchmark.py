@@ -270,7 +270,7 @@ _DATA_CACHE: dict = {}
 def _dataset(cfg):
     import utils
 
-    key = (cfg["task"], cfg.get("num_episodes"), cfg.get("num_steps"), cfg["network"].get("action_horizon", 1))
+    key = (cfg["task"], cfg.get("num_episodes"), cfg.get("num_steps"), utils.action_horizon(cfg))
     if key not in _DATA_CACHE:
         _DATA_CACHE.clear()
         _DATA_CACHE[key] = utils.make_dataset(cfg)
@@ -1015,14 +1015,20 @@ def _baseline_norm_rows(rows: list[dict]) -> list[dict]:
     return list(out.values())
 
 
+def _job_setting(row: dict, name: str) -> int:
+    """An optional integer setting of a row's job (1 when unset): the row's own field, else its job's key (rows
+    written before the field joined them)."""
+    return int(row.get(name) or json.loads(row.get("job_key") or "{}").get(name) or 1)
+
+
 def _action_horizon(row: dict) -> int:
-    """The actions per prediction of a select row's network and memories (1: no chunks), read from its job's key."""
-    return int(row.get("action_horizon") or json.loads(row.get("job_key") or "{}").get("action_horizon") or 1)
+    """The actions per prediction of a select row's network and memories (1: no chunks)."""
+    return _job_setting(row, "action_horizon")
 
 
 def _val_rounds(row: dict) -> int:
-    """The rounds of a select row's raced rollout choice (1: no race), read from its job's key."""
-    return int(row.get("val_rounds") or json.loads(row.get("job_key") or "{}").get("val_rounds") or 1)
+    """The rounds of a select row's raced rollout choice (1: no race)."""
+    return _job_setting(row, "val_rounds")
 
 
 def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:

@@ -47,7 +47,7 @@ def test_the_data_holds_each_rows_next_actions_and_the_bounds_repeat(datasets_pa
     assert plain.action_horizon == 1 and torch.equal(plain.act, raw["action"])
 
 
-def test_chunked_1nn_plays_the_demonstrated_actions_through_the_ensemble(datasets_path, tmp_path):
+def test_chunked_1nn_plays_the_demonstrated_actions_through_the_ensemble(datasets_path, tmp_path, monkeypatch):
     """At a demonstrated state, chunked 1-NN predicts that state's own next actions; the rollout runs the ensemble."""
     ds = utils.make_dataset(_cfg(tmp_path, method="nn1", horizon=3))
     policy, _, _ = utils.make_policy("nn1", ds, _cfg(tmp_path, method="nn1"), seed=0)
@@ -60,11 +60,8 @@ def test_chunked_1nn_plays_the_demonstrated_actions_through_the_ensemble(dataset
         seen.append((p, k["env"]))
         return real(p, *a, **k)
 
-    utils.evaluate = spy
-    try:
-        result, _ = utils.run_eval(policy, ds, 2, 1000)
-    finally:
-        utils.evaluate = real
+    monkeypatch.setattr(utils, "evaluate", spy)
+    result, _ = utils.run_eval(policy, ds, 2, 1000)
     (wrapped, env), = seen
     assert isinstance(wrapped, ActionChunkPolicy) and wrapped.actor is policy and wrapped.horizon == 3
     assert ("ensemble", "sum") in env.observation_spec.keys(True, True)  # the primer, on the env run_eval built

@@ -36,7 +36,7 @@ from torchrl_mcnn.data.registry import DATASETS
 from torchrl_mcnn.envs.factory import make_env
 from torchrl_mcnn.evaluation import EvalResult, evaluate
 from torchrl_mcnn.memories.builders import build_memories
-from torchrl_mcnn.modules.chunking import ActionChunkPolicy, TemporalEnsemble
+from torchrl_mcnn.modules.chunking import ACT_DECAY, ActionChunkPolicy, TemporalEnsemble
 from torchrl_mcnn.modules.normalization import INPUT_NORMS, input_normalization
 from torchrl_mcnn.modules.trust_region import TrustRegionActor
 from torchrl_mcnn.selection import HOLDOUT_CRITERIA, SELECTION_MODES
@@ -205,7 +205,7 @@ def _validate_action_horizon(cfg: Mapping[str, Any], method: str) -> None:
     net = cfg.get("network") or {}
     if net.get("action_horizon") is not None:
         _check_int(cfg, "network.action_horizon", minimum=1, what=" (actions per prediction; 1: no chunks)")
-    decay = net.get("ensemble_decay", 0.01)
+    decay = net.get("ensemble_decay", ACT_DECAY)
     if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not math.isfinite(decay) or decay < 0:
         raise ValueError(f"Config key 'network.ensemble_decay' must be a finite number >= 0 (the temporal "
                          f"ensemble's m; ACT's 0.01), got {decay!r}.")
@@ -422,7 +422,7 @@ class Dataset:
     eval_search: str = "exact"  # the memory search of every rollout (run_eval); training always searches exactly
     eval_search_options: dict = field(default_factory=dict)  # search.target_recall, search.warmup_queries
     action_horizon: int = 1  # network.action_horizon: each row's "action" is its next H actions, flattened
-    ensemble_decay: float = 0.01  # network.ensemble_decay: the temporal ensemble's m at evaluation (H > 1)
+    ensemble_decay: float = ACT_DECAY  # network.ensemble_decay: the temporal ensemble's m at evaluation (H > 1)
 
     @property
     def action_dim(self) -> int:
@@ -596,7 +596,7 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
     n_ep = int(td["episode"].unique().numel())
     logger.info("data: %s, %d transitions in %d episodes", dataset_id, td.shape[0], n_ep)
     td = td.select("observation", "action", "episode")
-    horizon, decay = action_horizon(cfg), float((cfg.get("network") or {}).get("ensemble_decay", 0.01))
+    horizon, decay = action_horizon(cfg), float((cfg.get("network") or {}).get("ensemble_decay", ACT_DECAY))
     if horizon > 1:  # every method then learns (and remembers) chunks; run_eval adds the temporal ensemble
         td["action"] = action_chunks(td["action"], td["episode"], horizon).flatten(1)
         logger.info("actions: chunks of the next %d actions (%d values a row)", horizon, td["action"].shape[-1])
@@ -768,10 +768,10 @@ def run_eval(policy, ds: Dataset, episodes: int, seed: int, env=None,
         env = make_eval_env(policy, ds)
     played = policy  # what the rollouts run; the diagnostics below read the actor itself
     if ds.action_horizon > 1:  # the chunked actor's rollouts: one action a step from its overlapping chunks
-        if ("ensemble", "sum") not in env.observation_spec.keys(True, True):
+        played = ActionChunkPolicy(policy, ds.action_horizon, ds.action_dim, ds.ensemble_decay)
+        if played.ensemble.sum_key not in env.observation_spec.keys(True, True):
             raise ValueError("run_eval: a chunked recipe (network.action_horizon > 1) needs the temporal ensemble's "
                              "state in the env: build it with make_eval_env(policy, ds), or pass env=None.")
-        played = ActionChunkPolicy(policy, ds.action_horizon, ds.action_dim, ds.ensemble_decay)
     reseed_policy(policy)  # the same sampling noise for every evaluation of the same weights
     try:
         with evaluation_search(policy, ds.eval_search, ds.eval_search_options):

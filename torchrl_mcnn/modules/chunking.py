@@ -39,7 +39,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["ActionChunkPolicy", "TemporalEnsemble"]
+__all__ = ["ACT_DECAY", "ActionChunkPolicy", "TemporalEnsemble"]
+
+#: ACT's ensemble decay ``m``
+ACT_DECAY = 0.01
 
 
 class TemporalEnsemble(TensorDictModuleBase):
@@ -58,15 +61,13 @@ class TemporalEnsemble(TensorDictModuleBase):
         state_key: where the state lives (under the root and under ``"next"``).
 
     Examples:
-        >>> import torch
-        >>> from torchrl.envs import TransformedEnv
         >>> ens = TemporalEnsemble(horizon=4, action_dim=2)
         >>> primer = ens.make_tensordict_primer()  # env.append_transform(primer) zeroes the state at reset
         >>> sorted(primer.primers.keys(True, True))
         [('ensemble', 'sum'), ('ensemble', 'weight')]
     """
 
-    def __init__(self, horizon: int, action_dim: int, decay: float = 0.01, *, in_key: NestedKey = "action_chunk",
+    def __init__(self, horizon: int, action_dim: int, decay: float = ACT_DECAY, *, in_key: NestedKey = "action_chunk",
                  out_key: NestedKey = "action", state_key: str = "ensemble"):
         super().__init__()
         if int(horizon) != horizon or horizon < 1:
@@ -148,7 +149,7 @@ class ActionChunkPolicy(TensorDictModuleBase):
         (torch.Size([5, 2]), True)
     """
 
-    def __init__(self, actor: TensorDictModuleBase, horizon: int, action_dim: int, decay: float = 0.01, *,
+    def __init__(self, actor: TensorDictModuleBase, horizon: int, action_dim: int, decay: float = ACT_DECAY, *,
                  action_key: NestedKey = "action", chunk_key: NestedKey = "action_chunk"):
         super().__init__()
         self.actor = actor
