@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -140,3 +141,70 @@ def test_the_paper_mcnn_remembers_chunks_and_returns_them_at_its_memories(datase
     assert torch.isfinite(utils.loss_total(loss(utils.make_replay_buffer(ds, cfg, "mcnn", bank).sample())))
     _, diag = utils.run_eval(policy, ds, 1, 1000)  # the memory figures of the actor itself, under the ensemble
     assert {"w_train_mean", "w_eval_mean", "raw_beyond_clip_train"} <= set(diag)
+
+
+def test_a_list_of_horizons_is_chosen_on_validation_and_only_the_choice_meets_the_eval_seeds(
+        datasets_path, tmp_path, monkeypatch):
+    """network.action_horizon=[1, 3]: each horizon trained and selected in its own folder, scored on the validation
+    seeds, the best kept; the eval seeds are played once, by the chosen policy, and give what that horizon's own run
+    gives."""
+    cfg = _cfg(tmp_path, method="mlp_bc", horizon=[1, 3])
+    cfg["select"].update(val_episodes=2, val_seed=50000)
+    played = []
+    real = utils.run_eval
+
+    def spy(policy, ds, episodes, seed, *a, **k):
+        played.append((ds.action_horizon, seed, episodes))
+        return real(policy, ds, episodes, seed, *a, **k)
+
+    monkeypatch.setattr(utils, "run_eval", spy)
+    final = train.run(cfg)
+    choice = final["action_horizon_selection"]
+    scores = {int(h): v for h, v in choice["validation_scores"].items()}
+    assert set(scores) == {1, 3} and choice["chosen"] == final["action_horizon"]
+    best = max(scores.values())
+    assert choice["chosen"] == min(h for h, v in scores.items() if v == best)  # the best, a tie: the shorter
+    eval_plays = [p for p in played if p[1] == 1000]
+    assert eval_plays == [(choice["chosen"], 1000, 2)]  # the eval seeds: once, by the choice
+    assert all(seed == 50000 for _, seed, _ in played if seed != 1000)  # everything else: validation seeds
+    for h in (1, 3):
+        assert json.loads((tmp_path / "run" / f"horizon{h}" / "config.json").read_text())["network"][
+            "action_horizon"] == h
+    assert json.loads((tmp_path / "run" / "final.json").read_text())["score"] == final["score"]
+    # the chosen horizon run on its own (same seed, same data) scores what the choice scored
+    alone = _cfg(tmp_path, method="mlp_bc", horizon=choice["chosen"], run_dir=str(tmp_path / "alone"))
+    alone["select"].update(val_episodes=2, val_seed=50000)
+    monkeypatch.setattr(utils, "run_eval", real)
+    solo = train.run(alone)
+    assert solo["score"] == pytest.approx(final["score"], abs=1e-6)
+    assert solo["selection"]["chosen"] == final["selection"]["chosen"]
+
+
+@pytest.mark.parametrize(
+    ("horizon", "over", "message"),
+    [
+        ([8], {}, "needs at least two distinct positive integers"),
+        ([1, 1], {}, "needs at least two distinct positive integers"),
+        ([1, 0], {}, "'network.action_horizon' must be a positive integer"),
+        ([1, 8], {"select.mode": "holdout"}, "chosen by validation rollouts, but select.mode is 'holdout'"),
+    ],
+)
+def test_horizon_choice_config_errors(tmp_path, horizon, over, message):
+    cfg = _cfg(tmp_path, horizon=horizon)
+    for key, value in over.items():
+        section, name = key.split(".")
+        cfg[section][name] = value
+    with pytest.raises(ValueError, match=message):
+        utils.validate_config(cfg)
+
+
+def test_a_backbone_refuses_a_horizon_list_with_chunks(tmp_path):
+    cfg = _cfg(tmp_path, method="diffusion_bc", horizon=[1, 4])
+    utils.apply_backbone(cfg, "diffusion")
+    with pytest.raises(ValueError, match="diffusion_bc does not take action chunks"):
+        utils.validate_config(cfg)
+
+
+def test_one_run_takes_one_horizon(datasets_path, tmp_path):
+    with pytest.raises(ValueError, match=r"'network.action_horizon' is a list \[1, 8\]: one training run takes one"):
+        utils.make_dataset(_cfg(tmp_path, horizon=[1, 8]))

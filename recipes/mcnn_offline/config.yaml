@@ -66,7 +66,8 @@ network:
   num_cells: [256, 256]
   input_norm: none        # the network's input: none | zscore | zscore_clip | isotropic | auto (chosen by held-out action error); memories are searched z-scored
   action_horizon: 1       # H: every prediction (and memory) holds the next H actions, executed with ACT's temporal
-                          # ensemble (mlp, mcnn and the non-parametric methods; 1: one action, no ensemble)
+                          # ensemble (mlp, mcnn and the non-parametric methods; 1: one action, no ensemble);
+                          # a list, e.g. [1, 8]: one run per horizon, the best on the validation episodes kept
   ensemble_decay: 0.01    # the ensemble's m: a prediction made j steps ago weighs exp(m j) (ACT's 0.01)
 
 optim:

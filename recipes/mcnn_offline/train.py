@@ -3,10 +3,14 @@
     python recipes/mcnn_offline/train.py task=door-human method=mcnn optim.steps=20000
     python recipes/mcnn_offline/train.py task=door-expert num_episodes=10 method=mcnn_diffusion backbone=diffusion
     python recipes/mcnn_offline/train.py task=door-expert num_episodes=10 method=mcnn_bet backbone=bet
+    python recipes/mcnn_offline/train.py task=door-expert num_episodes=10 method=mcnn_interp \
+        'network.action_horizon=[1,8]'
 
 Reads top to bottom: data -> policy and loss -> replay buffer -> training loop with periodic
-evaluation -> final evaluation. A run stopped with Ctrl-C (or killed with SIGTERM) writes a
-checkpoint and resumes from it on the next identical command, with no lost or repeated steps.
+evaluation -> selection -> final evaluation. With ``network.action_horizon=[1,8]`` the first four run once per
+horizon (in ``run_dir/horizon<H>``), and only the horizon with the best validation score is evaluated. A run
+stopped with Ctrl-C (or killed with SIGTERM) writes a checkpoint and resumes from it on the next identical command,
+with no lost or repeated steps.
 """
 
 from __future__ import annotations
@@ -34,9 +38,38 @@ def run(cfg) -> dict:
     utils.validate_config(cfg)  # bad values fail here, naming the key, before any data is loaded
     if str(cfg["device"]) != "cpu":
         log.warning("device=%s is available, but this recipe trains and evaluates on the CPU", cfg["device"])
-    torch.manual_seed(cfg["seed"])
     # the default folder is outputs/<task>/<method>/seed<seed>, a Minari id's "/" written "__", never outside outputs/
     run_dir = Path(cfg["run_dir"]) if cfg["run_dir"] else utils.default_run_dir(cfg)
+    horizons = utils.horizon_candidates(cfg)
+    if horizons is None:
+        policy, ds, info, logger = train_and_select(cfg, run_dir)
+    else:  # network.action_horizon=[1,8]: one policy per horizon, the best on the validation episodes is kept
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
+        policy, ds, info = None, None, {}
+        scores, logger = {}, utils.make_logger(cfg, run_dir)
+        for h in horizons:  # each in its own folder, with its own checkpoint: an interrupted choice resumes
+            sub = utils.with_action_horizon(cfg, h)
+            sub["run_dir"] = str(run_dir / f"horizon{h}")
+            candidate, candidate_ds, candidate_info, _ = train_and_select(sub, Path(sub["run_dir"]))
+            scores[h] = utils.rollout_scores(candidate, candidate_ds, sub)  # validation seeds, never the eval seeds
+            log.info("action horizon %d: validation score %.2f", h, scores[h])
+            if logger is not None:
+                logger.log_scalar("select/horizon_validation_score", scores[h], step=h)
+            if policy is None or scores[h] > scores[info["action_horizon"]]:  # a tie keeps the shorter (listed first)
+                policy, ds, info = candidate, candidate_ds, {**candidate_info, "action_horizon": h}
+        info["action_horizon_selection"] = {"validation_scores": {str(h): v for h, v in scores.items()},
+                                            "chosen": info["action_horizon"],
+                                            "val_seed": int(cfg["select"]["val_seed"]),
+                                            "val_episodes": int(cfg["select"]["val_episodes"])}
+        log.info("action horizon chosen on the validation episodes: %d", info["action_horizon"])
+    return final_evaluation(policy, ds, cfg, run_dir, info, logger)
+
+
+def train_and_select(cfg: dict, run_dir: Path):
+    """Data, policy, training and selection for one horizon; returns the policy, its data, what final.json
+    records of them (the selection, the input normalization chosen, the training history) and the run's logger."""
+    torch.manual_seed(cfg["seed"])
     if cfg["checkpoint"]["resume"] and cfg["method"] in utils.TRAINED_METHODS:
         # before config.json is overwritten: a checkpoint is only resumed with the config that wrote it
         utils.check_resume_config(run_dir / "checkpoint.pt", cfg)
@@ -103,17 +136,22 @@ def run(cfg) -> dict:
         val_scores = {r["step"]: r["validation_score"] for r in history if "validation_score" in r}
         policy, selection = utils.select_policy(cfg["method"], policy, ds, cfg, cfg["seed"], snapshots, val_scores)
 
-    # 4. final evaluation on the shared episode seeds
+    return policy, ds, {"selection": selection, "input_norm": cfg["network"].get("input_norm"),
+                        "input_norm_selection": norm_choice, "history": history,
+                        "action_horizon": utils.action_horizon(cfg)}, logger
+
+
+def final_evaluation(policy, ds, cfg: dict, run_dir: Path, info: dict, logger) -> dict:
+    """4. The final evaluation on the shared episode seeds, written to ``run_dir/final.json`` and the logger."""
     result, diag = utils.run_eval(policy, ds, cfg["eval"]["final_episodes"], cfg["eval"]["seed"])
-    final = {**utils.summarize(result), **diag, "selection": selection, "search_backend": ds.eval_search,
-             "input_norm": cfg["network"].get("input_norm"), "input_norm_selection": norm_choice, "history": history}
+    final = {**utils.summarize(result), **diag, "search_backend": ds.eval_search, **info}
     (run_dir / "final.json").write_text(json.dumps(final, indent=2))
     if logger is not None:
         logger.log_scalar("final/score", final["score"], step=cfg["optim"]["steps"])
         logger.log_scalar("final/normalized_mean", final["normalized_mean"], step=cfg["optim"]["steps"])
     log.info(
-        "final: %s %s %s %.2f success %.2f (%d episodes) -> %s",
-        cfg["task"], cfg["method"], final["score_name"], final["score"], final["success_rate"], result.episodes,
+        "final: %s %s (action horizon %d) %s %.2f success %.2f (%d episodes) -> %s",
+        cfg["task"], cfg["method"], final["action_horizon"], final["score_name"], final["score"], final["success_rate"], result.episodes,
         run_dir,
     )
     return final

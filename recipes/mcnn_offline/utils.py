@@ -7,6 +7,7 @@ piece from the config, and ``train.py`` reads top to bottom.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json
 import logging
@@ -201,9 +202,16 @@ CHUNKED_METHODS = MLP_METHODS + NONPARAMETRIC_METHODS
 
 
 def _validate_action_horizon(cfg: Mapping[str, Any], method: str) -> None:
-    """``network.action_horizon`` (int >= 1) and ``network.ensemble_decay`` (finite, >= 0), and where H > 1 works."""
+    """``network.action_horizon`` (int >= 1, or a list of them to choose from) and ``network.ensemble_decay``
+    (finite, >= 0), and where H > 1 works."""
     net = cfg.get("network") or {}
-    if net.get("action_horizon") is not None:
+    horizons = net.get("action_horizon")
+    if isinstance(horizons, (list, tuple)):
+        _validate_horizon_choice(cfg, method, horizons)
+        for h in horizons:
+            _validate_action_horizon(with_action_horizon(cfg, h), method)
+        return
+    if horizons is not None:
         _check_int(cfg, "network.action_horizon", minimum=1, what=" (actions per prediction; 1: no chunks)")
     decay = net.get("ensemble_decay", ACT_DECAY)
     if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not math.isfinite(decay) or decay < 0:
@@ -605,8 +613,49 @@ def make_dataset(cfg: Mapping[str, Any]) -> Dataset:
 
 
 def action_horizon(cfg: Mapping[str, Any]) -> int:
-    """``network.action_horizon`` (1 when unset): the number of future actions each prediction holds."""
-    return int((cfg.get("network") or {}).get("action_horizon", 1) or 1)
+    """``network.action_horizon`` (1 when unset): the number of future actions each prediction holds.
+
+    Raises:
+        ValueError: when it is a list of horizons to choose from (:func:`horizon_candidates`): one run trains one.
+    """
+    value = (cfg.get("network") or {}).get("action_horizon", 1)
+    if isinstance(value, (list, tuple)):
+        raise ValueError(f"Config key 'network.action_horizon' is a list {list(value)}: one training run takes one "
+                         "horizon; train.py chooses among them (horizon_candidates, with_action_horizon).")
+    return int(value or 1)
+
+
+def horizon_candidates(cfg: Mapping[str, Any]) -> list[int] | None:
+    """The horizons to choose from when ``network.action_horizon`` is a list (e.g. ``[1, 8]``), else ``None``.
+
+    ``train.py`` then trains and selects one policy per horizon, scores each on the validation episodes
+    (``select.val_seed``, ``select.val_episodes``), keeps the best (a tie: the shorter horizon) and plays only that
+    one on the eval seeds: the grid's choice of ``docs/results.md`` ("The action horizon chosen on the validation
+    seeds"), for one training seed.
+    """
+    value = (cfg.get("network") or {}).get("action_horizon")
+    return [int(h) for h in value] if isinstance(value, (list, tuple)) else None
+
+
+def with_action_horizon(cfg: Mapping[str, Any], horizon: int) -> dict:
+    """A copy of ``cfg`` with ``network.action_horizon`` set to one ``horizon``."""
+    out = copy.deepcopy(dict(cfg))
+    out["network"] = {**(out.get("network") or {}), "action_horizon": horizon}
+    return out
+
+
+def _validate_horizon_choice(cfg: Mapping[str, Any], method: str, horizons: Sequence[Any]) -> None:
+    """A list of horizons: at least two, distinct, and chosen by validation rollouts."""
+    if len(horizons) < 2 or len(set(map(str, horizons))) != len(horizons):
+        raise ValueError(f"Config key 'network.action_horizon' is {list(horizons)}: a list of horizons to choose "
+                         "from needs at least two distinct positive integers, e.g. network.action_horizon=[1,8] "
+                         "(or one integer: no choice).")
+    select = cfg.get("select") or {}
+    if select.get("mode", "rollout") != "rollout":
+        raise ValueError(f"Config key 'network.action_horizon' is a list {list(horizons)}, which is chosen by "
+                         f"validation rollouts, but select.mode is {select.get('mode')!r}: pass select.mode=rollout, "
+                         "or one horizon (held-out errors of chunks of different lengths are not comparable).")
+    _check_int(cfg, "select.val_episodes", minimum=1, what=" (validation episodes that choose the horizon)")
 
 
 # ----------------------------------------------------------------------------- policies
