@@ -984,8 +984,9 @@ def _horizon_choice_section(sel_rows: list[dict]) -> list[str]:
     lines = ["## The action horizon chosen on the validation seeds (select grid, rollout variant)", "",
              "Per cell, the rollout variant of each action horizon run (`--action-horizon`; 1: one action a "
              "prediction) was chosen on pooled validation episodes; the horizon whose chosen candidate scored higher "
-             "there is the choice (a tie: the shorter), and the eval seeds only score it. Rows of other horizons were "
-             "trained in other sessions, possibly on another machine (see `docs/analysis.md`).", "",
+             "there is the choice (a tie: the shorter), and the eval seeds only score it. The recipe makes the same "
+             "choice for one training seed with `network.action_horizon=[1,8]` (`docs/method.md`). Rows of other "
+             "horizons were trained in other sessions, possibly on another machine (see `docs/analysis.md`).", "",
              "| cell | input | horizon: best pooled validation | horizon: eval (per-seed means) | chosen | chosen - H 1, "
              "paired |", "|---|---|---|---|---|---|"]
     for (cell, norm, scheme), by_h in sorted(compared.items()):
