@@ -110,6 +110,12 @@ def test_the_variant_trains_selects_and_scores_on_chunks(datasets_path, tmp_path
         ({"network.ensemble_decay": float("nan")}, "'network.ensemble_decay' must be a finite number >= 0"),
         ({"select.mode": "holdout", "select.criterion": "closed_loop"},
          "its dynamics model steps one action at a time"),
+        # a list of horizons to choose from
+        ({"network.action_horizon": [8]}, "needs at least two distinct positive integers"),
+        ({"network.action_horizon": [1, 1]}, "needs at least two distinct positive integers"),
+        ({"network.action_horizon": [1, 0]}, "'network.action_horizon' must be a positive integer"),
+        ({"network.action_horizon": [1, 8], "select.mode": "holdout"},
+         "chosen by validation rollouts, but select.mode is 'holdout'"),
     ],
 )
 def test_action_horizon_config_errors(tmp_path, over, message):
@@ -178,24 +184,6 @@ def test_a_list_of_horizons_is_chosen_on_validation_and_only_the_choice_meets_th
     solo = train.run(alone)
     assert solo["score"] == pytest.approx(final["score"], abs=1e-6)
     assert solo["selection"]["chosen"] == final["selection"]["chosen"]
-
-
-@pytest.mark.parametrize(
-    ("horizon", "over", "message"),
-    [
-        ([8], {}, "needs at least two distinct positive integers"),
-        ([1, 1], {}, "needs at least two distinct positive integers"),
-        ([1, 0], {}, "'network.action_horizon' must be a positive integer"),
-        ([1, 8], {"select.mode": "holdout"}, "chosen by validation rollouts, but select.mode is 'holdout'"),
-    ],
-)
-def test_horizon_choice_config_errors(tmp_path, horizon, over, message):
-    cfg = _cfg(tmp_path, horizon=horizon)
-    for key, value in over.items():
-        section, name = key.split(".")
-        cfg[section][name] = value
-    with pytest.raises(ValueError, match=message):
-        utils.validate_config(cfg)
 
 
 def test_a_backbone_refuses_a_horizon_list_with_chunks(tmp_path):
