@@ -1,6 +1,9 @@
-"""Screen: does MLP-BC gain from action chunks (ACT's temporal ensemble)? Validation episode seeds only.
+"""Screen: does MLP-BC gain from action chunks (ACT's temporal ensemble), or from a history of observations?
+Validation episode seeds only.
 
     python benchmarks/chunk_screen.py --task door-human --H 8 --seed 0 --eval-at 2000 4000 6000 8000
+    python benchmarks/chunk_screen.py --task door-human --K 4 --seed 0 --eval-at 2000 4000 6000 8000 \
+        --out benchmarks/results/history_screen.jsonl
 
 The screen run in the twenty-third session to choose `--action-horizon` for the select grid (the numbers in
 `docs/analysis.md`; rows in `benchmarks/results/chunk_screen.jsonl`, `--out`). The network is the recipe's MLP-BC
@@ -10,6 +13,11 @@ trained on each row's next H actions in its episode (the last one repeated past 
 oldest prediction; `--open-loop`: each chunk played out instead). Episodes are seeded 50000 + 1000 * seed, ... (the
 select grid's per-seed validation seeds), never the evaluation seeds of `docs/results.md`. The library's version of
 the same policy is the recipe's `network.action_horizon` (`torchrl_mcnn.modules.chunking`).
+
+`--K` (the twenty-fourth session's screen): the network's input is the last K observations of the episode, stacked
+oldest first (the episode's first observation repeated before its start), and the rollout keeps the same window,
+reset where the env's step count is 0 (as torchrl's `CatFrames` is at reset). Human demonstrations pause and correct
+themselves; robomimic (Mandlekar et al., CoRL 2021) found policies with a history far ahead of BC on human data.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ def main(argv=None) -> None:
     p.add_argument("--task", default="door-human")
     p.add_argument("--num-episodes", type=int, default=None)
     p.add_argument("--H", type=int, default=1, help="actions per prediction")
+    p.add_argument("--K", type=int, default=1, help="observations in the input window (1: the current one)")
     p.add_argument("--m", type=float, default=0.01, help="the ensemble's decay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=10000)
@@ -52,14 +61,18 @@ def main(argv=None) -> None:
     task = get_task(a.task)
     td = load_minari_tensordict(task.dataset_id, num_episodes=a.num_episodes)
     obs, act, ep = td["observation"], td["action"], td["episode"]
-    n, dim, horizon = act.shape[0], act.shape[1], a.H
-    last = torch.zeros(n, dtype=torch.long)  # the last row of each row's episode
+    n, dim, horizon, window = act.shape[0], act.shape[1], a.H, a.K
+    obs_dim = obs.shape[1]
+    first = torch.zeros(n, dtype=torch.long)  # the first and last rows of each row's episode
+    last = torch.zeros(n, dtype=torch.long)
     for e in ep.unique():
         rows = (ep == e).nonzero().squeeze(-1)
-        last[rows] = rows.max()
+        first[rows], last[rows] = rows.min(), rows.max()
     index = torch.stack([torch.minimum(torch.arange(n) + j, last) for j in range(horizon)], -1)  # (N, H)
     target = act[index].reshape(n, horizon * dim)
-    net = nn.Sequential(nn.Linear(obs.shape[1], 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
+    past = torch.stack([torch.maximum(torch.arange(n) - j, first) for j in reversed(range(window))], -1)  # (N, K)
+    inputs = obs[past].reshape(n, window * obs_dim)
+    net = nn.Sequential(nn.Linear(window * obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
                         nn.Linear(256, horizon * dim))
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     g = torch.Generator().manual_seed(a.seed)
@@ -75,9 +88,13 @@ def main(argv=None) -> None:
             self.buf, self.t = [], 0
 
         def forward(self, t):
+            obs_now = t["observation"].reshape(1, obs_dim)
             if int(t["step_count"].reshape(-1)[0]) == 0:
                 self.buf, self.t = [], 0
-            x = t["observation"].reshape(1, -1)
+                self.frames = obs_now.repeat(window, 1)
+            else:
+                self.frames = torch.cat([self.frames[1:], obs_now])
+            x = self.frames.reshape(1, -1)
             if a.open_loop:
                 if self.t % horizon == 0:
                     self.cur = torch.tanh(net(x)).reshape(horizon, dim)
@@ -101,7 +118,7 @@ def main(argv=None) -> None:
         r = evaluate(ChunkPolicy(), task, episodes=a.val_episodes, seed=val_seed)
         net.train()
         rec = dict(task=a.task, n=a.num_episodes, H=horizon, m=a.m, open_loop=a.open_loop, seed=a.seed, step=step,
-                   val=r.normalized_mean, success=r.success_rate, sec=r.seconds)
+                   val=r.normalized_mean, success=r.success_rate, sec=r.seconds, **({"K": window} if window > 1 else {}))
         print(json.dumps(rec), flush=True)
         with open(a.out, "a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -109,7 +126,7 @@ def main(argv=None) -> None:
     t0 = time.time()
     for step in range(1, a.steps + 1):
         b = torch.randint(n, (256,), generator=g)
-        loss = ((torch.tanh(net(obs[b])) - target[b]) ** 2).mean()
+        loss = ((torch.tanh(net(inputs[b])) - target[b]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import benchmark  # noqa: E402
+import benchmark_report  # noqa: E402
 
 CACHE = ROOT / "benchmarks" / "results" / "grid.jsonl"
 
@@ -27,7 +28,7 @@ def cached_rows() -> list[dict]:
 
 def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
     out = tmp_path / "results.md"
-    benchmark.write_report(cached_rows, out, "python recipes/benchmark.py --report-only", None)
+    benchmark_report.write_report(cached_rows, out, "python recipes/benchmark.py --report-only", None)
     text = out.read_text()
     assert (tmp_path / "results_scores.png").stat().st_size > 0
     main = [r for r in cached_rows if r["grid"] == "main"]
@@ -87,9 +88,9 @@ def test_paper_mcnn_early_stop_table_pairs_the_rows_by_seed_and_episode():
     es = [row("mcnn_es", 0, [10.0, 20.0], best_step=50), row("mcnn_es", 1, [30.0, 30.0], best_step=100),
           row("mlp_bc_es", 0, [10.0, 10.0], best_step=10), row("mlp_bc_es", 1, [10.0, 10.0], best_step=20)]
     main = [row("mcnn", 0, [0.0, 10.0], grid="main"), row("mcnn", 1, [30.0, 20.0], grid="main")]
-    _, main_by = benchmark._group(main)
-    summary = {k: benchmark._stats(v) for k, v in main_by.items()}
-    text = "\n".join(benchmark._early_stop_section(es, summary, main_by))
+    _, main_by = benchmark_report._group(main)
+    summary = {k: benchmark_report._stats(v) for k, v in main_by.items()}
+    text = "\n".join(benchmark_report._early_stop_section(es, summary, main_by))
     table = text.split("### The paper's MCNN, early-stopped", 1)[1]
     line = next(x for x in table.splitlines() if x.startswith("| door-expert | 10 demos |"))
     diffs = np.array([10.0, 10.0, 0.0, 10.0])  # ES - last, per (seed, episode)
@@ -142,14 +143,14 @@ def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows)
     sel = [r for r in cached_rows if r["grid"] == "select" and r["cell"] == de10]
     if not sel:
         pytest.skip("no select rows for door-expert 10 demos in the cache")
-    main_by = benchmark._group([r for r in cached_rows if r["grid"] == "main"])[1]
+    main_by = benchmark_report._group([r for r in cached_rows if r["grid"] == "main"])[1]
     variant = [r for r in sel if r["method"] == "mcnn_interp_rollout"]
     # a baseline 1000 points above every variant episode, with the input normalization "none"
     strong = [{**r, "grid": "norms", "method": "mlp_bc", "input_norm": "none",
                "normalized_per_episode": [x + 1000.0 for x in r["normalized_per_episode"]],
                "normalized_mean": r["normalized_mean"] + 1000.0} for r in variant]
-    without = "\n".join(benchmark._select_section(sel, main_by))
-    with_strong = "\n".join(benchmark._select_section(sel, main_by, strong))
+    without = "\n".join(benchmark_report._select_section(sel, main_by))
+    with_strong = "\n".join(benchmark_report._select_section(sel, main_by, strong))
     assert "MLP-BC (input: none, last step)" in with_strong and "MLP-BC (input: none" not in without
     assert "against mlp_bc_none" in with_strong and "against mlp_bc_none" not in without
     assert "MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos" in with_strong
@@ -214,15 +215,15 @@ def test_peer_bc_eval_seed_rows_are_marked_and_kept_apart(tmp_path):
            "eps": 50, "val_seed": 50000, "score": 90.0}
     ev = {**val, "eps": 100, "val_seed": 10000, "seeds_kind": "eval", "score": 70.0}
     out.write_text(json.dumps(val) + "\n" + json.dumps(ev) + "\n")
-    lines = benchmark._peer_section(out, "none")
+    lines = benchmark_report._peer_section(out, "none")
     text = "\n".join(lines)
     val_part, eval_part = text.split("on the eval seeds", 1)
     assert "90.0" in val_part and "70.0" not in val_part
     assert "70.0" in eval_part
-    assert benchmark._peer_eval_scores(out, "door-expert", 10) == []  # ours, not the peer
+    assert benchmark_report._peer_eval_scores(out, "door-expert", 10) == []  # ours, not the peer
     peer = {**ev, "row": "d3rlpy", "score": 101.0}
     out.write_text(out.read_text() + json.dumps(peer) + "\n" + json.dumps({**peer, "seeds_kind": "validation"}) + "\n")
-    assert benchmark._peer_eval_scores(out, "door-expert", 10) == [101.0]
+    assert benchmark_report._peer_eval_scores(out, "door-expert", 10) == [101.0]
 
 
 def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(datasets_path, monkeypatch):
@@ -242,7 +243,7 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     job = benchmark._jobs(args)[0]
     job["episodes"] = 1
     rows = benchmark.run_select_cell(job)
-    assert {r["method"] for r in rows} == set(benchmark.SELECT_LABEL) and len(rows) == 2 * len(benchmark.SELECT_LABEL)
+    assert {r["method"] for r in rows} == set(benchmark_report.SELECT_LABEL) and len(rows) == 2 * len(benchmark_report.SELECT_LABEL)
     for seed in (0, 1):
         mine = [r for r in rows if r["seed"] == seed]
         assert {r["val_seed"] for r in mine} == {benchmark.VAL_SEED + seed * benchmark.VAL_SEED_STRIDE}
@@ -264,10 +265,10 @@ def test_select_cell_validates_each_seed_on_its_own_episodes_and_resolves_auto(d
     if first["chosen"] == variant["chosen"]:
         assert first["normalized_per_episode"] == variant["normalized_per_episode"]
     # the report keeps raced rows apart (by their job's key: rows written before "val_rounds" joined them too)
-    assert {benchmark._val_rounds(r) for r in rows} == {2}
-    assert benchmark._val_rounds({**variant, "val_rounds": None}) == 2
-    assert benchmark._val_rounds({"job_key": json.dumps({"grid": "select"})}) == 1
-    report = benchmark._select_section(rows, {})
+    assert {benchmark_report._val_rounds(r) for r in rows} == {2}
+    assert benchmark_report._val_rounds({**variant, "val_rounds": None}) == 2
+    assert benchmark_report._val_rounds({"job_key": json.dumps({"grid": "select"})}) == 1
+    report = benchmark_report._select_section(rows, {})
     assert "the rollout choice raced over up to 2 rounds" in report[0] and "--val-rounds 2" in report[2]
     assert any(line.startswith("- The race against its first round alone") for line in report)
     firsts = [benchmark.VAL_SEED + s * benchmark.VAL_SEED_STRIDE for s in (0, 1)]
@@ -319,7 +320,7 @@ def test_select_cell_with_the_auto_criterion_decides_once_per_cell(datasets_path
     assert len(errors) == 2 * 3 and all(e > 0 for e in errors)  # 2 seeds x 3 folds
     used = {r["holdout_criterion_used"] for r in rows}
     assert used == {"closed_loop" if sum(errors) / len(errors) < 0.5 else "action_error"}
-    report = benchmark._select_section(rows, {})
+    report = benchmark_report._select_section(rows, {})
     assert "holdout criterion `auto`" in report[0] and "--holdout-criterion auto" in report[2]
 
 
@@ -347,7 +348,7 @@ def test_online_section_pools_the_training_seeds(tmp_path):
     for key in ("offline_objective", "network_input_norm"):
         del old["budget"][key]
     cache.write_text("\n".join(json.dumps(r) for r in [*recs, old]) + "\n")
-    text = "\n".join(benchmark._online_section(cache))
+    text = "\n".join(benchmark_report._online_section(cache))
     # the dip is the lowest score within max(20% of 10000, 2000) = the evaluation at 2000 steps
     assert "| mcnn_td3bc | mcnn | td3bc | 2 | 101.0 +- 1.0 (100.0, 102.0) | 94.0 +- 4.0 (90.0, 98.0) | " \
            "98.0 +- 2.0 (96.0, 100.0) | -7.0 +- 3.0 (-10.0, -4.0) |" in text
@@ -369,7 +370,7 @@ def test_online_dip_is_counted_from_the_end_of_the_actor_warmup(tmp_path):
 
     assert online_grid.summarize_row(warm[0])["dip"] == 0.7  # the evaluation at 6000 = 4000 + 2000 steps
     assert online_grid.summarize_row(plain)["dip"] == 0.6
-    text = "\n".join(benchmark._online_section(cache))
+    text = "\n".join(benchmark_report._online_section(cache))
     assert "| mcnn_td3bc | mcnn | td3bc | 1 | 100.0 | 0.7 | 0.5 | -99.3 |" in text
     assert "(10000 online steps, offline objective bc, actor warm-up 4000, 1 seed)" in text
     assert "td3bc: MCNN 0.50 vs MLP 0.50 (tied to 2 decimals)" in text  # equal finals are not "above"
@@ -384,7 +385,7 @@ def test_online_section_shows_the_memory_weight_and_the_chosen_memory_term(tmp_p
     rec["memory_selection"] = {"k": 10, "lamda": 0.3}
     mlp = _online_record("mlp_td3bc", "mlp", "td3bc", 0, [100.0, 0.5, 0.5], 0.5)
     cache.write_text("\n".join(json.dumps(r) for r in [rec, mlp]) + "\n")
-    text = "\n".join(benchmark._online_section(cache))
+    text = "\n".join(benchmark_report._online_section(cache))
     assert "| 0.47 / 0.02 (k, lambda: 10, 0.3) |" in text
     assert "| mlp_td3bc | mlp | td3bc | 1 |" in text and "| 0.50 / 0.50 | - |" in text  # no memories: no weight
 
@@ -568,7 +569,7 @@ def test_backbone_variants_take_k_candidates_from_the_command_line():
     with pytest.raises(ValueError, match="--backbone-ks"):
         benchmark._jobs(parse([*base, "--backbone-ks", "0"]))
     row = {"lamda": 0.3, "k": 10, "best_lamda": 1e9, "best_k": 1}
-    assert benchmark._fmt_choice(row, "lamda", "k") == "k=10 0.3" and benchmark._fmt_choice(row, "best_lamda", "best_k") == "1e9"
+    assert benchmark_report._fmt_choice(row, "lamda", "k") == "k=10 0.3" and benchmark_report._fmt_choice(row, "best_lamda", "best_k") == "1e9"
 
 
 @pytest.mark.slow
@@ -629,13 +630,13 @@ def test_select_report_names_the_cells_searched_with_the_leave_one_out_index():
         (cell(task="pointmaze-medium", num_steps=10_000), "mcnn_interp_rollout", [{"n_train": 10_000}]),
         (cell(task="door-expert", num_episodes=10), "mcnn_interp_rollout", [{"n_train": 2000}]),
     ]
-    lines = benchmark._loo_search_note(entries)
+    lines = benchmark_report._loo_search_note(entries)
     assert len(lines) == 2 and "pointmaze-umaze 100k steps" in lines[1]
     assert "pointmaze-medium" not in lines[1] and "door-expert" not in lines[1]
-    assert benchmark._loo_search_note(entries[1:]) == []
+    assert benchmark_report._loo_search_note(entries[1:]) == []
     # a backbone's variant is named too
     backbone = [(cell(task="pointmaze-medium", num_steps=100_000), "diffusion_interp", [old])]
-    assert "pointmaze-medium 100k steps" in benchmark._loo_search_note(backbone)[1]
+    assert "pointmaze-medium 100k steps" in benchmark_report._loo_search_note(backbone)[1]
 
 
 def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
@@ -652,7 +653,7 @@ def test_variant_1m_section_lists_every_run_of_the_benchmark(tmp_path):
     (tmp_path / "variant_1m.json").write_text(json.dumps(
         run(400.0, 200.0, search_options={"warmup_queries": 1000, "target_recall": 0.999}, effort=16)))
     (tmp_path / "variant_1m_loo.json").write_text(json.dumps(run(756.0, 328.0)))
-    lines = benchmark._variant_1m_section(tmp_path / "variant_1m.json", [])
+    lines = benchmark_report._variant_1m_section(tmp_path / "variant_1m.json", [])
     text = "\n".join(lines)
     assert "| exact | 400 | 450 | 1 | 52.1 | 100% |" in text and "| auto (faiss) | 200 | 250 | 1 | 51.9 | 100% |" in text
     assert "faiss tuned on its first 1000 lookups (nprobe 16)" in text and "**2.0x**" in text
@@ -673,10 +674,10 @@ def test_bet_bins_flag_reaches_the_key_and_another_k_gets_its_own_table():
             .read_text().splitlines() if '"method": "bet"' in line]
     both = rows + [{**r, "overrides": {**r["overrides"], "backbone.num_bins": 8, "backbone.sampling": "argmax"}}
                    for r in rows]
-    heads = [line for line in benchmark._backbone_sections(both, [], {}) if line.startswith("## Backbones")]
+    heads = [line for line in benchmark_report._backbone_sections(both, [], {}) if line.startswith("## Backbones")]
     assert heads[1].endswith("(BeT: the bin by argmax, not the official multinomial draw; K = 8 bins, not the "
                              "official 64)") and len(heads) == 2
-    assert benchmark.bet_variant(rows[0]) == ("sample", 64) and benchmark.bet_variant({"method": "nn1"}) is None
+    assert benchmark_report.bet_variant(rows[0]) == ("sample", 64) and benchmark_report.bet_variant({"method": "nn1"}) is None
 
 
 def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table():
@@ -703,14 +704,14 @@ def test_bet_sampling_flag_reaches_the_key_and_argmax_rows_get_their_own_table()
                "normalized_per_episode": [x + 50.0 for x in r["normalized_per_episode"]],
                "normalized_mean": r["normalized_mean"] + 50.0}
               for r in sampled]
-    lines = benchmark._backbone_sections(sampled + argmax + nn1, [], {})
+    lines = benchmark_report._backbone_sections(sampled + argmax + nn1, [], {})
     text = "\n".join(lines)
     heads = [line for line in lines if line.startswith("## Backbones")]
     assert heads == ["## Backbones (diffusion and behaviour transformers)",
                      "## Backbones (diffusion and behaviour transformers) (BeT: the bin by argmax, not the official "
                      "multinomial draw)"]
     first, second = text.split(heads[1])
-    mean = lambda rs, m: benchmark._fmt(benchmark._stats([r for r in rs if r["method"] == m])["mean"])  # noqa: E731
+    mean = lambda rs, m: benchmark_report._fmt(benchmark_report._stats([r for r in rs if r["method"] == m])["mean"])  # noqa: E731
     bet_row = lambda part: next(line for line in part.splitlines() if line.startswith("| door-expert | 10 demos | BeT ("))  # noqa: E731
     assert f"| {mean(sampled, 'bet')} ±" in bet_row(first) and f"| {mean(argmax, 'bet')} ±" in bet_row(second)
     # the argmax table holds BeT rows, 1-NN and the MLP rows only, and checks only the BeT targets
@@ -741,17 +742,17 @@ def test_rerun_section_compares_each_later_1nn_row_with_the_main_grid_episode_by
     main = [{"method": "nn1", "cell": cell, "normalized_per_episode": [100.0, 50.0, 0.0, 10.0]},
             {"method": "mlp_bc", "cell": cell, "normalized_per_episode": [1.0] * 4}]
     later = {"method": "nn1", "cell": cell, "normalized_per_episode": [100.0, 50.0004, 30.0], "rerun_date": "2026-12-21"}
-    lines = benchmark._rerun_section(main, [], [later])
+    lines = benchmark_report._rerun_section(main, [], [later])
     row = next(line for line in lines if line.startswith("| door-expert"))
     # the first 3 episodes (the shorter row): means 50.0 and 60.0, 2 of 3 within 1e-3, the largest gap 30
     assert row == "| door-expert 10 demos | rerun 2026-12-21 | 3 | 50.0 | 60.0 | 2 of 3 | 30.0 | exact / exact |"
-    assert benchmark._rerun_section(main, [], []) == []  # nothing to compare: no section
+    assert benchmark_report._rerun_section(main, [], []) == []  # nothing to compare: no section
     # a later row whose evaluation searched approximately (auto at >= 100k memories) says so; below, auto is exact
     big = {**later, "eval_search": "auto", "n_train": 100_000}
-    row = next(line for line in benchmark._rerun_section(main, [], [big]) if line.startswith("| door-expert"))
+    row = next(line for line in benchmark_report._rerun_section(main, [], [big]) if line.startswith("| door-expert"))
     assert row.endswith("| exact / approximate (auto) |")
     small = {**later, "eval_search": "auto", "n_train": 2000}
-    row = next(line for line in benchmark._rerun_section(main, [], [small]) if line.startswith("| door-expert"))
+    row = next(line for line in benchmark_report._rerun_section(main, [], [small]) if line.startswith("| door-expert"))
     assert row.endswith("| exact / exact |")
 
 
@@ -765,7 +766,7 @@ def test_a_backbone_row_records_how_its_evaluation_searched_the_memories(dataset
     (row,) = benchmark.run_backbone_job(job)
     assert row["method"] == "nn1" and row["eval_search"] == "auto"
     assert row["eval_search_options"]["warmup_queries"] > 0
-    assert benchmark._loo_search_note([(json.dumps(row["cell"], sort_keys=True), "diffusion_interp",
+    assert benchmark_report._loo_search_note([(json.dumps(row["cell"], sort_keys=True), "diffusion_interp",
                                         [dict(row, n_train=100_000)])]) == []
 
 
@@ -781,13 +782,13 @@ def test_a_backbone_cell_rerun_at_more_episodes_shows_each_rows_count_and_cuts_t
     main = [r for r in map(json.loads, (cache / "grid.jsonl").read_text().splitlines())
             if r.get("grid") == "main" and r["cell"] == fifty[0]["cell"] and r["method"] == "mlp_bc"]
     assert len(main) == 3 and all(len(r["normalized_per_episode"]) == 100 for r in main)
-    lines = benchmark._backbones_section(fifty + hundred, main)
+    lines = benchmark_report._backbones_section(fifty + hundred, main)
     row = lambda label: next(x for x in lines if x.startswith(f"| door-expert | 10 demos | {label} |")).split(" | ")  # noqa: E731
     assert row("Diffusion-BC (eps)")[4] == "50" and row("MCNN+Diffusion")[4] == "100"
     mlp = row("MLP-BC (z-scored input) (main grid)")
     want = np.mean([x for r in main for x in r["normalized_per_episode"][:100]])
-    assert mlp[4] == "100" and mlp[5] == f"{benchmark._fmt(float(want))} ± " + mlp[5].split(" ± ")[1]
-    assert benchmark._episodes([*fifty, hundred[0]]) == "50, 50, 50, 100"
+    assert mlp[4] == "100" and mlp[5] == f"{benchmark_report._fmt(float(want))} ± " + mlp[5].split(" ± ")[1]
+    assert benchmark_report._episodes([*fifty, hundred[0]]) == "50, 50, 50, 100"
     # the runner plans 100 Adroit episodes: the report names the rows that hold fewer, and only those
     assert "- Fewer eval episodes per seed than planned: door-expert 10 demos: diffusion_bc (100 planned)." in lines
 
@@ -806,13 +807,13 @@ def test_backbone_targets_compare_rows_on_the_eval_episodes_both_hold():
     mcnn = [longer(r) for r in rows if r["method"] == "mcnn_diffusion"]
     nn1 = longer(next(r for p in sorted(cache.glob("backbones*.jsonl")) for r in map(json.loads, p.read_text().splitlines())
                       if r["method"] == "nn1" and r["cell"] == base[0]["cell"]))
-    targets = "\n".join(benchmark._backbones_section(base + mcnn + [nn1], [])).split("### Targets", 1)[1]
+    targets = "\n".join(benchmark_report._backbones_section(base + mcnn + [nn1], [])).split("### Targets", 1)[1]
     line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: MCNN+Diffusion"))
     bc = {r["seed"]: r for r in base if r["method"] == "diffusion_bc"}
     want = [np.mean(r["normalized_per_episode"][:50]) - bc[r["seed"]]["normalized_mean"] for r in sorted(mcnn, key=lambda r: r["seed"])]
     assert all(f"seed {s}: {x:+.2f}" in line for s, x in enumerate(want)), line
     line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: Diffusion variant"))
-    first50 = benchmark._fmt(float(np.mean(nn1["normalized_per_episode"][:50])))
+    first50 = benchmark_report._fmt(float(np.mean(nn1["normalized_per_episode"][:50])))
     assert f"1-NN {first50}" in line and line.endswith("(the parents on the variant's first 50 eval episodes).")
 
 
@@ -827,15 +828,15 @@ def test_a_variant_rerun_at_more_episodes_than_its_parents_is_cut_to_theirs():
                for r in rows if r["method"] in ("diffusion_bc", "diffusion_bc_x0")]
     variant = [{**r, "episodes": 100, "normalized_per_episode": first(r) + [1e3] * 50,
                 "normalized_mean": float(np.mean(first(r) + [1e3] * 50))} for r in rows if r["method"] == "diffusion_interp"]
-    targets = "\n".join(benchmark._backbones_section(parents + variant, [])).split("### Targets", 1)[1]
+    targets = "\n".join(benchmark_report._backbones_section(parents + variant, [])).split("### Targets", 1)[1]
     line = next(x for x in targets.splitlines() if x.startswith("- door-expert 10 demos, last: Diffusion variant"))
-    want = benchmark._fmt(float(np.mean([x for r in variant for x in first(r)])))
+    want = benchmark_report._fmt(float(np.mean([x for r in variant for x in first(r)])))
     assert line.startswith(f"- door-expert 10 demos, last: Diffusion variant (every point a memory) {want} vs")
     assert line.endswith("(every row on its first 50 eval episodes) (missing: nn1)."), line
 
 
 def test_lambdas_print_as_the_docs_write_them():
-    assert [benchmark._fmt_lambda(x) for x in (0.0, 0.3, 1.0, 10.0, 1e9, None)] == ["0", "0.3", "1", "10", "1e9", "–"]
+    assert [benchmark_report._fmt_lambda(x) for x in (0.0, 0.3, 1.0, 10.0, 1e9, None)] == ["0", "0.3", "1", "10", "1e9", "–"]
 
 
 def test_a_variant_missing_1nn_says_what_1nn_scored_on_its_validation_seeds():
@@ -849,18 +850,18 @@ def test_a_variant_missing_1nn_says_what_1nn_scored_on_its_validation_seeds():
     rows = [r for r in rows if r["method"] != "nn1"] + nn1[:1]
     variant = [r for r in rows if r["method"] == "diffusion_bc_interp"]
     assert len(variant) == 3 and nn1
-    targets = "\n".join(benchmark._backbones_section(rows, [])).split("### Targets", 1)[1]
+    targets = "\n".join(benchmark_report._backbones_section(rows, [])).split("### Targets", 1)[1]
     line = next(x for x in targets.splitlines() if x.startswith("- pen-expert 10 demos, last: Diffusion-BC (eps) variant"))
     val = float(np.mean([r["validation_variant"]["k=1,lamda=0"] for r in variant]))
     assert "**not met**" in line
-    assert (f"lambda 0 = 1-NN scored {benchmark._fmt(val)} over {variant[0]['val_episodes']} episodes, against "
-            f"{benchmark._fmt(nn1[0]['normalized_mean'])} here" in line), line
+    assert (f"lambda 0 = 1-NN scored {benchmark_report._fmt(val)} over {variant[0]['val_episodes']} episodes, against "
+            f"{benchmark_report._fmt(nn1[0]['normalized_mean'])} here" in line), line
     # met targets say nothing of the sort
     door = [r for p in sorted(cache.glob("backbones*.jsonl")) for r in map(json.loads, p.read_text().splitlines())
             if r["cell"] == {"task": "door-expert", "num_episodes": 10} and r["method"] in ("nn1", "diffusion_bc_interp")]
-    door_targets = "\n".join(benchmark._backbones_section(door, [])).split("### Targets", 1)[1]
+    door_targets = "\n".join(benchmark_report._backbones_section(door, [])).split("### Targets", 1)[1]
     assert "**met**" in door_targets and "1-NN scored" not in door_targets
-    assert benchmark._nn1_on_validation([{"val_episodes": 20}], "last") is None
+    assert benchmark_report._nn1_on_validation([{"val_episodes": 20}], "last") is None
 
 
 def test_job_minutes_sum_the_row_shares_and_name_the_select_rows_that_overcount():
@@ -869,9 +870,9 @@ def test_job_minutes_sum_the_row_shares_and_name_the_select_rows_that_overcount(
 
     rows = [row("a", "norms", 120.0), row("s1", "select", 60.0, seconds_share=True),
             row("s2", "select", 120.0, seconds_share=True), row("old", "select", 300.0)]
-    text = benchmark._job_minutes(rows)
+    text = benchmark_report._job_minutes(rows)
     assert text.startswith("norms 2, select 8 (5 of them from rows that count their seed's earlier evals again")
-    assert benchmark._job_minutes(rows[:3]) == "norms 2, select 3"
+    assert benchmark_report._job_minutes(rows[:3]) == "norms 2, select 3"
 
 
 def test_choice_stability_redoes_the_pooled_choice_without_each_seed():
@@ -886,14 +887,14 @@ def test_choice_stability_redoes_the_pooled_choice_without_each_seed():
     a, b = {"k": 1, "lamda": 1.0}, "k=1,lamda=1"
     # seed 2 alone prefers lambda 0: without seed 0 or seed 1 the choice moves to it; without seed 2 it stays
     tables = [{"k=1,lamda=0": 10.0, b: 14.0}, {"k=1,lamda=0": 10.0, b: 14.0}, {"k=1,lamda=0": 20.0, b: 10.0}]
-    cells, by = benchmark._group([row(s, t, a) for s, t in enumerate(tables)])
-    (line,) = benchmark._choice_stability(by, cells)
+    cells, by = benchmark_report._group([row(s, t, a) for s, t in enumerate(tables)])
+    (line,) = benchmark_report._choice_stability(by, cells)
     assert "**0 of 1** cells" in line
     assert "door-expert 10 demos (k=1,lamda=1, lead 1.5: k=1,lamda=0, k=1,lamda=0, k=1,lamda=1)" in line
     # a race: candidates it dropped are not chosen again
     race = {"dropped": {"k=1,lamda=0": 0}}
-    cells, by = benchmark._group([row(s, t, a, race) for s, t in enumerate(tables)])
-    (line,) = benchmark._choice_stability(by, cells)
+    cells, by = benchmark_report._group([row(s, t, a, race) for s, t in enumerate(tables)])
+    (line,) = benchmark_report._choice_stability(by, cells)
     assert "**1 of 1** cells (a raced choice" in line
 
 
@@ -910,15 +911,15 @@ def test_select_jobs_take_an_action_horizon_and_the_report_keeps_chunked_rows_ap
         benchmark._jobs(parse(["--grid", "norms", "--action-horizon", "4"]))
     # a chunked row is read from its job's key, and its MLP-BC is not taken for the unchunked baseline's
     row = {"job_key": chunked["key"]}
-    assert benchmark._action_horizon(row) == 8 and benchmark._action_horizon({"job_key": plain["key"]}) == 1
+    assert benchmark_report._action_horizon(row) == 8 and benchmark_report._action_horizon({"job_key": plain["key"]}) == 1
     cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
     base = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc")
     rows = [dict(base, key="a", job_key=plain["key"], normalized_mean=2.0),
             dict(base, key="b", job_key=chunked["key"], normalized_mean=9.0)]
-    groups = benchmark._select_groups(rows, "none")
+    groups = benchmark_report._select_groups(rows, "none")
     assert [g[-1] for g, _ in groups] == [1, 8] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
-    assert [r["key"] for r in benchmark._baseline_norm_rows(rows)] == ["a"]
-    assert [r["key"] for r in benchmark._baseline_norm_rows(rows[::-1])] == ["a"]  # whichever comes first
+    assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows)] == ["a"]
+    assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows[::-1])] == ["a"]  # whichever comes first
 
 
 @pytest.mark.parametrize(("val8", "chosen"), [(5.0, 8), (3.0, 1), (2.0, 1)])
@@ -933,9 +934,9 @@ def test_the_horizon_is_chosen_on_pooled_validation_never_on_the_eval_scores(val
                     normalized_mean=float(np.mean(scores)), success_rate=0.0, seconds=1.0, steps=10)
     # H 1 scores higher on the eval seeds; only the validation evidence may choose
     rows = [row(s, 1, 3.0, [10.0 + s, 12.0]) for s in (0, 1)] + [row(s, 8, val8, [4.0, 6.0 + s]) for s in (0, 1)]
-    lines = benchmark._horizon_choice_section(rows)
+    lines = benchmark_report._horizon_choice_section(rows)
     (table_row,) = [x for x in lines if x.startswith("| door-human")]
     cells = [c.strip() for c in table_row.split("|")[1:-1]]
     assert cells[2] == f"1: 3.0; 8: {val8:.1f}" and cells[4] == str(chosen)
     assert cells[5] == ("0.0" if chosen == 1 else "-6.0 ± 0.4")
-    assert benchmark._horizon_choice_section([r for r in rows if benchmark._action_horizon(r) == 8]) == []
+    assert benchmark_report._horizon_choice_section([r for r in rows if benchmark_report._action_horizon(r) == 8]) == []
