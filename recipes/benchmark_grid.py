@@ -1,6 +1,6 @@
 """What the benchmark grids are: their cells, seeds, lambda candidates and caches, and the recipe config every job
-starts from. Shared by the runner (``recipes/benchmark.py``) and its report (``recipes/benchmark_report.py``); nothing
-here imports torch.
+starts from. Shared by the runner (``recipes/benchmark.py``) and its report (``recipes/benchmark_report.py``); torch is
+imported only by ``_task_family``, which reads a task's family through the recipe.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
     python recipes/benchmark.py --report-only --out docs/results.md
 
-Every figure comes from a cached row (``benchmarks/results/*.jsonl``); nothing here trains, evaluates or imports
-torch. The grids themselves are defined in ``recipes/benchmark_grid.py`` and run by ``recipes/benchmark.py``.
+Every figure comes from a cached row (``benchmarks/results/*.jsonl``); nothing here trains or evaluates (a few
+sections read a constant or a name of the library or the recipe, imported where they are written). The grids themselves are defined in ``recipes/benchmark_grid.py`` and run by ``recipes/benchmark.py``.
 """
 
 from __future__ import annotations
