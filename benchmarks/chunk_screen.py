@@ -18,6 +18,10 @@ the same policy is the recipe's `network.action_horizon` (`torchrl_mcnn.modules.
 oldest first (the episode's first observation repeated before its start), and the rollout keeps the same window,
 reset where the env's step count is 0 (as torchrl's `CatFrames` is at reset). Human demonstrations pause and correct
 themselves; robomimic (Mandlekar et al., CoRL 2021) found policies with a history far ahead of BC on human data.
+
+`--ema d`: the rollouts use an exponential moving average of the weights (decay d, torch's `AveragedModel`), as
+Diffusion Policy (Chi et al., RSS 2023) does, against the swings of the validation score from one snapshot to the
+next.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ def main(argv=None) -> None:
     p.add_argument("--num-episodes", type=int, default=None)
     p.add_argument("--H", type=int, default=1, help="actions per prediction")
     p.add_argument("--K", type=int, default=1, help="observations in the input window (1: the current one)")
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="roll out an exponential moving average of the weights with this decay (0: the weights)")
     p.add_argument("--m", type=float, default=0.01, help="the ensemble's decay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=10000)
@@ -75,6 +81,9 @@ def main(argv=None) -> None:
     net = nn.Sequential(nn.Linear(window * obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
                         nn.Linear(256, horizon * dim))
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    averaged = (torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(a.ema))
+                if a.ema else None)
+    played = averaged.module if averaged is not None else net  # the weights the rollouts use
     g = torch.Generator().manual_seed(a.seed)
 
     class ChunkPolicy(TensorDictModuleBase):
@@ -97,10 +106,10 @@ def main(argv=None) -> None:
             x = self.frames.reshape(1, -1)
             if a.open_loop:
                 if self.t % horizon == 0:
-                    self.cur = torch.tanh(net(x)).reshape(horizon, dim)
+                    self.cur = torch.tanh(played(x)).reshape(horizon, dim)
                 out = self.cur[self.t % horizon]
             else:
-                pred = torch.tanh(net(x)).reshape(horizon, dim)
+                pred = torch.tanh(played(x)).reshape(horizon, dim)
                 self.buf.append((self.t, pred))
                 self.buf = [(s, q) for s, q in self.buf if self.t - s < horizon]
                 acts = torch.stack([q[self.t - s] for s, q in self.buf])  # oldest first
@@ -118,7 +127,8 @@ def main(argv=None) -> None:
         r = evaluate(ChunkPolicy(), task, episodes=a.val_episodes, seed=val_seed)
         net.train()
         rec = dict(task=a.task, n=a.num_episodes, H=horizon, m=a.m, open_loop=a.open_loop, seed=a.seed, step=step,
-                   val=r.normalized_mean, success=r.success_rate, sec=r.seconds, **({"K": window} if window > 1 else {}))
+                   val=r.normalized_mean, success=r.success_rate, sec=r.seconds, **({"K": window} if window > 1 else {}),
+                   **({"ema": a.ema} if a.ema else {}))
         print(json.dumps(rec), flush=True)
         with open(a.out, "a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -130,6 +140,8 @@ def main(argv=None) -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if averaged is not None:
+            averaged.update_parameters(net)
         if step in a.eval_at or step == a.steps:
             val(step)
     print("seconds", time.time() - t0, file=sys.stderr)
