@@ -19,7 +19,7 @@ oldest first (the episode's first observation repeated before its start), and th
 reset where the env's step count is 0 (as torchrl's `CatFrames` is at reset). Human demonstrations pause and correct
 themselves; robomimic (Mandlekar et al., CoRL 2021) found policies with a history far ahead of BC on human data.
 
-`--ema d`: the rollouts use an exponential moving average of the weights (decay d, torch's `AveragedModel`), as
+`--ema d`: the rollouts also use an exponential moving average of the weights (decay d, torch's `AveragedModel`), as
 Diffusion Policy (Chi et al., RSS 2023) does, against the swings of the validation score from one snapshot to the
 next.
 """
@@ -44,10 +44,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="door-human")
     p.add_argument("--num-episodes", type=int, default=None)
+    p.add_argument("--num-steps", type=int, default=None, help="or the first N transitions (PointMaze)")
     p.add_argument("--H", type=int, default=1, help="actions per prediction")
     p.add_argument("--K", type=int, default=1, help="observations in the input window (1: the current one)")
     p.add_argument("--ema", type=float, default=0.0,
-                   help="roll out an exponential moving average of the weights with this decay (0: the weights)")
+                   help="also roll out an exponential moving average of the weights with this decay, beside the "
+                        "weights themselves (0: only the weights)")
     p.add_argument("--m", type=float, default=0.01, help="the ensemble's decay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=10000)
@@ -66,6 +68,7 @@ def main(argv=None) -> None:
     torch.manual_seed(a.seed)
     task = get_task(a.task)
     td = load_minari_tensordict(task.dataset_id, num_episodes=a.num_episodes)
+    td = td[: a.num_steps] if a.num_steps else td  # the first N transitions, as the recipe's num_steps
     obs, act, ep = td["observation"], td["action"], td["episode"]
     n, dim, horizon, window = act.shape[0], act.shape[1], a.H, a.K
     obs_dim = obs.shape[1]
@@ -83,7 +86,6 @@ def main(argv=None) -> None:
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     averaged = (torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(a.ema))
                 if a.ema else None)
-    played = averaged.module if averaged is not None else net  # the weights the rollouts use
     g = torch.Generator().manual_seed(a.seed)
 
     class ChunkPolicy(TensorDictModuleBase):
@@ -92,9 +94,9 @@ def main(argv=None) -> None:
         in_keys = ["observation", "step_count"]
         out_keys = ["action"]
 
-        def __init__(self):
+        def __init__(self, played):
             super().__init__()
-            self.buf, self.t = [], 0
+            self.buf, self.t, self.played = [], 0, played
 
         def forward(self, t):
             obs_now = t["observation"].reshape(1, obs_dim)
@@ -106,10 +108,10 @@ def main(argv=None) -> None:
             x = self.frames.reshape(1, -1)
             if a.open_loop:
                 if self.t % horizon == 0:
-                    self.cur = torch.tanh(played(x)).reshape(horizon, dim)
+                    self.cur = torch.tanh(self.played(x)).reshape(horizon, dim)
                 out = self.cur[self.t % horizon]
             else:
-                pred = torch.tanh(played(x)).reshape(horizon, dim)
+                pred = torch.tanh(self.played(x)).reshape(horizon, dim)
                 self.buf.append((self.t, pred))
                 self.buf = [(s, q) for s, q in self.buf if self.t - s < horizon]
                 acts = torch.stack([q[self.t - s] for s, q in self.buf])  # oldest first
@@ -123,15 +125,15 @@ def main(argv=None) -> None:
     val_seed = 50000 + 1000 * a.seed
 
     def val(step):
-        net.eval()
-        r = evaluate(ChunkPolicy(), task, episodes=a.val_episodes, seed=val_seed)
-        net.train()
-        rec = dict(task=a.task, n=a.num_episodes, H=horizon, m=a.m, open_loop=a.open_loop, seed=a.seed, step=step,
-                   val=r.normalized_mean, success=r.success_rate, sec=r.seconds, **({"K": window} if window > 1 else {}),
-                   **({"ema": a.ema} if a.ema else {}))
-        print(json.dumps(rec), flush=True)
-        with open(a.out, "a") as f:
-            f.write(json.dumps(rec) + "\n")
+        # the weights, then (--ema) their moving average, on the same validation episodes: a paired comparison
+        for decay, played in ((0.0, net), *(((a.ema, averaged.module),) if averaged is not None else ())):
+            r = evaluate(ChunkPolicy(played), task, episodes=a.val_episodes, seed=val_seed)
+            rec = dict(task=a.task, n=a.num_episodes or a.num_steps, H=horizon, m=a.m, open_loop=a.open_loop, seed=a.seed,
+                       step=step, val=r.normalized_mean, success=r.success_rate, sec=r.seconds,
+                       **({"K": window} if window > 1 else {}), **({"ema": decay} if a.ema else {}))
+            print(json.dumps(rec), flush=True)
+            with open(a.out, "a") as f:
+                f.write(json.dumps(rec) + "\n")
 
     t0 = time.time()
     for step in range(1, a.steps + 1):

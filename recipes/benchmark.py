@@ -110,7 +110,7 @@ def _custom_cells(args) -> list[dict] | None:
 
 
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
-_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key", "val_rounds", "action_horizon")
+_OPTIONAL_KEYS = ("input_norm", "val_scheme", "val_episodes_key", "val_rounds", "action_horizon", "ema")
 
 
 def _jobs(args) -> list[dict]:
@@ -123,6 +123,12 @@ def _jobs(args) -> list[dict]:
     if horizon != 1 and args.grid != "select":
         raise SystemExit(f"--action-horizon {horizon} is a setting of the select grid (its MLP-BC network, variant "
                          f"and memories learn action chunks), not of --grid {args.grid}")
+    ema = getattr(args, "ema", 0.0)
+    if not 0.0 <= ema < 1.0:
+        raise SystemExit(f"--ema {ema}: pass a decay in [0, 1) (0: the weights themselves)")
+    if ema and args.grid != "select":
+        raise SystemExit(f"--ema {ema} is a setting of the select grid (its MLP-BC network's moving average of the "
+                         f"weights), not of --grid {args.grid}")
     if rounds != 1 and args.grid not in ("select", "backbones"):
         raise SystemExit(f"--val-rounds {rounds} is a setting of the select and backbones grids (their variants' "
                          f"rollout choice), not of --grid {args.grid}")
@@ -144,7 +150,7 @@ def _jobs(args) -> list[dict]:
                                  input_norm=None if norm == "isotropic" else norm,
                                  val_scheme=None if args.val_seeds == "shared" else args.val_seeds,
                                  val_rounds=None if rounds == 1 else rounds,
-                                 action_horizon=None if horizon == 1 else horizon))
+                                 action_horizon=None if horizon == 1 else horizon, ema=ema or None))
                 continue
             if grid == "norms":  # the baseline at every input normalization asked for (last step, no memories)
                 jobs += [dict(grid=grid, cell=cell, method="mlp_bc", seed=seed, episodes=episodes, label=norm,
@@ -234,6 +240,7 @@ def _select_cfg(job: dict) -> dict:
                          val_rounds=job.get("val_rounds") or 1)
     cfg["network"]["input_norm"] = job.get("input_norm") or "isotropic"  # None: a key made before norms joined it
     cfg["network"]["action_horizon"] = job.get("action_horizon") or 1
+    cfg["optim"]["ema"] = job.get("ema") or 0.0
     for k, v in job["overrides"].items():
         _set(cfg, k, v)
     return cfg
@@ -294,7 +301,8 @@ def run_select_cell(job: dict) -> list[dict]:
             return {"validation_score": val[step]}
 
         history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
-                                     eval_fn=snap, eval_interval=int(cfg["select"]["interval"]), resume=False)
+                                     eval_fn=snap, eval_interval=int(cfg["select"]["interval"]), resume=False,
+                                     **utils.optim_options(cfg, "mlp_bc"))
         es_step = choose_candidate(val, higher_is_better=True)
         snaps.load(es_step, policy)
         # with --val-rounds > 1 the variant's candidates race once every seed is trained (below)
@@ -348,7 +356,7 @@ def run_select_cell(job: dict) -> list[dict]:
                    if d["norm_choice"] else {}),
                 "val_scheme": job.get("val_scheme") or "shared", "val_seed": _val_seed(job, seed),
                 "val_episodes": job["val_episodes"], "val_rounds": rounds, **_search_record(ds),
-                "action_horizon": ds.action_horizon,
+                "action_horizon": ds.action_horizon, "ema": float(cfg["optim"]["ema"]),
                 **({"holdout_criterion": criterion, "holdout_criterion_used": used,
                     "model_one_step_error": model_errors} if criterion != "action_error" else {})}
 
@@ -428,7 +436,8 @@ def run_job(job: dict) -> list[dict]:
                 r, d = utils.run_eval(policy, ds, 10, VAL_SEED + 1000)
                 return {"normalized_mean": utils.summarize(r)["normalized_mean"], **d}
         history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
-                                     eval_fn=eval_fn, eval_interval=interval)
+                                     eval_fn=eval_fn, eval_interval=interval,
+                                     **utils.optim_options(cfg, job["method"]))
     suffix, extra = "", {}
     if best["state"] is not None:
         policy.load_state_dict(best["state"])
@@ -508,6 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-horizon", type=int, default=1,
                    help="select grid: the network and the memories predict the next H actions, executed with ACT's "
                         "temporal ensemble (the recipe's network.action_horizon; 1: one action)")
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="select grid: snapshots, validation and every row use a moving average of the MLP-BC "
+                        "network's weights with this decay (the recipe's optim.ema; 0: the weights themselves)")
     p.add_argument("--select-interval", type=int, default=2000, help="select grid: steps between snapshots")
     p.add_argument("--val-seeds", default="per_seed", choices=["per_seed", "shared"],
                    help="select grid: each training seed validates on its own episode seeds (per_seed) or all on "
@@ -756,7 +768,7 @@ def run_backbone_job(job: dict) -> list[dict]:
     t_train = time.perf_counter()
     history = utils.train_policy(policy, loss, rb, steps=job["steps"], lr=cfg["optim"]["lr"], progress=False,
                                  eval_fn=eval_fn, eval_interval=int(cfg["select"]["interval"]), resume=False,
-                                 **utils.backbone_optimizer(cfg, job["method"]))
+                                 **utils.optim_options(cfg, job["method"]))
     step_ms = 1000 * (time.perf_counter() - t_train - spent[0]) / job["steps"]
     # the last weights, to score the variant from them after the baseline's best snapshot is loaded (extra state too)
     trained = copy.deepcopy(policy.state_dict()) if job.get("variant_key") else None

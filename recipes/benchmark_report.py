@@ -467,15 +467,15 @@ def _criterion_text(criterion: str, sel: list[dict]) -> str:
 
 def _select_groups(sel_rows: list[dict], default_norm: str) -> list[tuple[tuple, list[dict]]]:
     """The select grid's sections: one per network input normalization, validation-seed scheme, holdout criterion,
-    race and action horizon, the recipe's default first (and the per-seed scheme first: the shared one is the grid's
+    race, moving average of the weights and action horizon, the recipe's default first (and the per-seed scheme first: the shared one is the grid's
     first design)."""
     def group(r):
         return (r.get("input_norm", "isotropic"), r.get("val_scheme", "shared"), r.get("holdout_criterion", "action_error"),
-                _val_rounds(r), _action_horizon(r))
+                _val_rounds(r), _ema(r), _action_horizon(r))
 
     order = sorted({group(r) for r in sel_rows},
                    key=lambda g: (g[0] != default_norm, g[1] != "per_seed", g[2] != "action_error", g[0], g[2], g[3],
-                                  g[4]))
+                                  g[4], g[5]))
     return [(g, [r for r in sel_rows if group(r) == g]) for g in order]
 
 
@@ -490,7 +490,7 @@ def _horizon_choice_section(sel_rows: list[dict]) -> list[str]:
     the same normalization and validation scheme), the horizon whose best pooled validation score is higher (a tie:
     the shorter). Only the validation evidence chooses; the eval seeds score the choice."""
     variants = [r for r in sel_rows if r["method"] == "mcnn_interp_rollout" and _val_rounds(r) == 1
-                and r.get("holdout_criterion", "action_error") == "action_error"]
+                and r.get("holdout_criterion", "action_error") == "action_error" and _ema(r) == 0]
     setting = {}
     for r in variants:
         setting.setdefault((json.dumps(r["cell"], sort_keys=True), r.get("input_norm", "isotropic"),
@@ -524,10 +524,11 @@ def _horizon_choice_section(sel_rows: list[dict]) -> list[str]:
 def _baseline_norm_rows(rows: list[dict]) -> list[dict]:
     """MLP-BC at every input normalization measured, one row per cell, seed and normalization: the norms grid's rows
     and the select grid's own last-step rows (they do not depend on the validation scheme). A chunked network
-    (``--action-horizon``) is another policy: its rows stay in its own section."""
+    (``--action-horizon``) or an averaged one (``--ema``) is another policy: its rows stay in its own section."""
     out = {}
     for r in [r for r in rows if r["grid"] == "norms"] + [r for r in rows if r["grid"] == "select"
-                                                           and r["method"] == "mlp_bc" and _action_horizon(r) == 1]:
+                                                           and r["method"] == "mlp_bc" and _action_horizon(r) == 1
+                                                           and _ema(r) == 0]:
         out.setdefault((json.dumps(r["cell"], sort_keys=True), r["seed"], r.get("input_norm", "isotropic")),
                        {**r, "input_norm": r.get("input_norm", "isotropic")})
     return list(out.values())
@@ -542,6 +543,11 @@ def _job_setting(row: dict, name: str) -> int:
 def _action_horizon(row: dict) -> int:
     """The actions per prediction of a select row's network and memories (1: no chunks)."""
     return _job_setting(row, "action_horizon")
+
+
+def _ema(row: dict) -> float:
+    """The decay of the moving average of a select row's network weights (0: the weights themselves)."""
+    return float(row.get("ema") or json.loads(row.get("job_key") or "{}").get("ema") or 0.0)
 
 
 def _val_rounds(row: dict) -> int:
@@ -568,12 +574,14 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     criterion = first.get("holdout_criterion", "action_error")
     rounds = _val_rounds(first)
     horizon = _action_horizon(first)
+    ema = _ema(first)
     title = "## Best in every cell: the k-NN variant, rollout or holdout selection (select grid" + (
         "" if default else f"; network input {own_norm}, not the recipe's default") + (
         "" if scheme == "per_seed" else "; validation seeds shared by the training seeds") + (
         "" if criterion == "action_error" else f"; holdout criterion `{criterion}`") + (
         "" if rounds == 1 else f"; the rollout choice raced over up to {rounds} rounds") + (
-        "" if horizon == 1 else f"; actions in chunks of {horizon}, ACT's temporal ensemble") + ")"
+        "" if horizon == 1 else f"; actions in chunks of {horizon}, ACT's temporal ensemble") + (
+        "" if not ema else f"; weights averaged, decay {ema:g}") + ")"
     if scheme == "per_seed":
         val_text = (f"validation seeds of training seed s from {VAL_SEED} + {VAL_SEED_STRIDE} s, so the pooled evidence "
                     "holds distinct episodes for every seed")
@@ -586,6 +594,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              + ("" if criterion == "action_error" else f" --holdout-criterion {criterion}")
              + ("" if rounds == 1 else f" --val-rounds {rounds}")
              + ("" if horizon == 1 else f" --action-horizon {horizon}")
+             + ("" if not ema else f" --ema {ema:g}")
              + " --workers 2` (one job per cell, "
              "its 3 training seeds pooled). Per seed, MLP-BC is trained with the input normalization "
              f"`network.input_norm={own_norm}`{' (the recipe default)' if default else ''} and a snapshot every "
@@ -608,7 +617,12 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
              + ("" if horizon == 1 else
                 f" Here the network (its last-step and early-stopped rows, and the variant's memories) predicts the next "
                 f"{horizon} actions, played with ACT's temporal ensemble (`network.action_horizon={horizon}`); the "
-                "1-NN, VINN and other-normalization MLP-BC rows are the one-action baselines."), "",
+                "1-NN, VINN and other-normalization MLP-BC rows are the one-action baselines.")
+             + ("" if not ema else
+                f" Here every snapshot, validation rollout and row of the network (its last-step and early-stopped rows, "
+                f"and the variant's network) uses an exponential moving average of its weights with decay {ema:g} "
+                f"(`optim.ema={ema:g}`, as Diffusion Policy), training going on from the weights themselves; the "
+                "1-NN, VINN and other-normalization MLP-BC rows are the baselines without it."), "",
              f"Cells done: **{len(cells)} of {len(planned)}**." + (f" Not run yet: {', '.join(missing)}." if missing else ""),
              "", "| task | data | method | score ± se | per-seed means | success | chosen (k, lambda, step) |",
              "|---|---|---|---|---|---|---|"]

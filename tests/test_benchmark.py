@@ -940,3 +940,35 @@ def test_the_horizon_is_chosen_on_pooled_validation_never_on_the_eval_scores(val
     assert cells[2] == f"1: 3.0; 8: {val8:.1f}" and cells[4] == str(chosen)
     assert cells[5] == ("0.0" if chosen == 1 else "-6.0 ± 0.4")
     assert benchmark_report._horizon_choice_section([r for r in rows if benchmark_report._action_horizon(r) == 8]) == []
+
+
+def test_select_jobs_take_a_weight_average_and_the_report_keeps_its_rows_apart():
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
+    plain, averaged = benchmark._jobs(parse(cell))[0], benchmark._jobs(parse([*cell, "--ema", "0.999"]))[0]
+    assert '"ema"' not in plain["key"] and '"ema": 0.999' in averaged["key"]  # old keys stay valid
+    assert benchmark._select_cfg(averaged)["optim"]["ema"] == 0.999
+    assert benchmark._select_cfg(plain)["optim"]["ema"] == 0.0
+    for bad in ("1.0", "-0.5"):
+        with pytest.raises(SystemExit, match=f"--ema {float(bad)}: pass a decay in"):
+            benchmark._jobs(parse([*cell, "--ema", bad]))
+    with pytest.raises(SystemExit, match="--ema 0.9 is a setting of the select grid .* not of --grid norms"):
+        benchmark._jobs(parse(["--grid", "norms", "--ema", "0.9"]))
+    assert benchmark_report._ema({"job_key": averaged["key"]}) == 0.999
+    assert benchmark_report._ema({"job_key": plain["key"]}) == 0.0 and benchmark_report._ema({"ema": 0.99}) == 0.99
+    cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
+    base = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc")
+    rows = [dict(base, key="a", job_key=plain["key"], normalized_mean=2.0),
+            dict(base, key="b", job_key=averaged["key"], normalized_mean=9.0)]
+    groups = benchmark_report._select_groups(rows, "none")
+    assert [g[-2] for g, _ in groups] == [0.0, 0.999] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
+    assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows[::-1])] == ["a"]  # not the baseline's
+    section = benchmark_report._select_section([dict(rows[1], normalized_per_episode=[9.0], success_rate=0.0,
+                                                     seconds=1.0, steps=10)], {}, default=True)
+    assert section[0].endswith("; weights averaged, decay 0.999)") and "--ema 0.999" in section[2]
+    # the horizon choice compares variants without the average only
+    variant = dict(base, method="mcnn_interp_rollout", pooled_validation={"k=1,lamda=0": 1.0},
+                   normalized_per_episode=[1.0], normalized_mean=1.0, success_rate=0.0, seconds=1.0, steps=10)
+    rows = [dict(variant, job_key=averaged["key"]),
+            dict(variant, job_key=json.dumps({"grid": "select", "action_horizon": 8, "ema": 0.999}))]
+    assert benchmark_report._horizon_choice_section(rows) == []

@@ -74,6 +74,8 @@ optim:
   lr: 3.0e-4
   batch_size: 256
   steps: 20000
+  ema: 0.0                # > 0: every evaluation (validation, snapshots, the final policy) uses a moving average of
+                          # the weights with this decay (e.g. 0.999, as Diffusion Policy); 0: the weights themselves
 
 eval:
   interval: 5000

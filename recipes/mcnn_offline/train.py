@@ -127,7 +127,7 @@ def train_and_select(cfg: dict, run_dir: Path):
             policy, loss, rb, steps=cfg["optim"]["steps"], lr=cfg["optim"]["lr"], run_dir=run_dir,
             checkpoint_interval=cfg["checkpoint"]["interval"], eval_fn=eval_fn, eval_interval=interval,
             log_fn=log_fn, progress=cfg["progress"], resume=cfg["checkpoint"]["resume"], config=given_cfg,
-            **utils.backbone_optimizer(cfg, cfg["method"]),
+            **utils.optim_options(cfg, cfg["method"]),
         )
 
     # 3b. selection: the stopping step, and for the variant its k and lambda (rollout or holdout, see select.mode)

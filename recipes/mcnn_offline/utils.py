@@ -135,6 +135,10 @@ def validate_config(cfg: Mapping[str, Any]) -> None:
             raise ValueError(
                 f"Config key 'optim.lr' must be a positive finite number, got {lr!r} (e.g. optim.lr=3e-4)."
             )
+        ema = (cfg.get("optim") or {}).get("ema", 0.0)
+        if isinstance(ema, bool) or not isinstance(ema, (int, float)) or not 0.0 <= ema < 1.0:
+            raise ValueError(f"Config key 'optim.ema' must be a number in [0, 1) (the decay of the moving average "
+                             f"of the weights that evaluation uses; 0: the weights themselves), got {ema!r}.")
         _check_int(cfg, "checkpoint.interval", minimum=0, what=" (0: only the final/interrupt checkpoint)")
         _check_int(cfg, "eval.interval", minimum=0, what=" (0: no evaluation during training)")
         if _get(cfg, "eval.interval"):
@@ -942,7 +946,7 @@ def write_checkpoint_file(path: Path, state: Mapping[str, Any]) -> None:
 
 def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list[dict],
                     config: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None,
-                    eval_pending: bool = False) -> None:
+                    eval_pending: bool = False, ema: WeightAverage | None = None) -> None:
     """Atomically writes everything needed to continue exactly: weights, optimizer, loss step, RNG, config.
 
     Every value is a tensor or a plain container, so :func:`read_checkpoint` loads it with
@@ -950,6 +954,7 @@ def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list
     renamed over it (:func:`write_checkpoint_file`): a crash or a signal leaves the previous checkpoint or the
     new one, never half of one. ``rng`` (default: the RNG now) and ``eval_pending`` are for a signal during the
     evaluation at ``step``: the RNG from before it, and a mark that the resumed run evaluates ``step`` first.
+    ``ema``: the moving average of the weights (``optim.ema``), saved beside the weights that train.
     """
     state = {
         "format": CHECKPOINT_FORMAT,
@@ -961,6 +966,7 @@ def save_checkpoint(path: Path, *, step: int, policy, loss, optim, history: list
         "history": _plain(history),
         "config": _plain(config) if config is not None else None,
         "eval_pending": bool(eval_pending),
+        "ema": ema.state_dict() if ema is not None else None,
     }
     write_checkpoint_file(path, state)
 
@@ -1007,7 +1013,8 @@ def read_checkpoint(path: Path, *, keys: tuple[str, ...] = _CHECKPOINT_KEYS, fmt
 
 
 def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
-                    config: Mapping[str, Any] | None = None) -> tuple[int, list[dict], bool]:
+                    config: Mapping[str, Any] | None = None,
+                    ema: WeightAverage | None = None) -> tuple[int, list[dict], bool]:
     """Restores what :func:`save_checkpoint` wrote; returns ``(step, history, eval_pending)``.
 
     ``eval_pending``: the evaluation at ``step`` was interrupted (checkpoints written before the mark read
@@ -1034,6 +1041,8 @@ def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
             loss.load_state_dict(state["loss"])
         if optim is not None and state["optim"] is not None:
             optim.load_state_dict(state["optim"])
+        if ema is not None:
+            ema.load_state_dict(state.get("ema"))
     except (RuntimeError, KeyError, ValueError) as err:
         first = str(err).strip().splitlines()[0]
         raise RuntimeError(
@@ -1045,6 +1054,90 @@ def load_checkpoint(path: Path, *, policy, loss, optim, lr: float | None = None,
 
 
 # ----------------------------------------------------------------------------- training
+class WeightAverage:
+    """An exponential moving average of a policy's parameters, swapped into the policy while it is evaluated.
+
+    The rule is torch's (``torch.optim.swa_utils.get_ema_multi_avg_fn``): the first update copies the weights, each
+    later one moves the average a fraction ``1 - decay`` towards them. Written here rather than with
+    ``AveragedModel`` because that deep-copies the whole policy (memory banks and search structures included),
+    while the recipe evaluates, snapshots and checkpoints its one live policy: the average is copied into that
+    policy's parameters for an evaluation and the training weights copied back after it. Buffers (memories, input
+    normalization) are not averaged: training does not change them.
+
+    Examples:
+        >>> import torch
+        >>> net = torch.nn.Linear(2, 1)
+        >>> avg = WeightAverage(net, decay=0.9)
+        >>> avg.update()                       # the first update: the average is the weights
+        >>> with torch.no_grad():
+        ...     _ = net.weight.add_(1.0)
+        >>> avg.update()                       # 0.9 * old + 0.1 * new
+        >>> with avg.applied():
+        ...     moved = net.weight.clone()
+        >>> bool(torch.allclose(moved, net.weight - 0.9))
+        True
+    """
+
+    def __init__(self, policy: torch.nn.Module, decay: float):
+        if not 0.0 < float(decay) < 1.0:
+            raise ValueError(f"WeightAverage: decay must lie in (0, 1) (optim.ema), got {decay!r}.")
+        self.decay = float(decay)
+        self.names = [n for n, _ in policy.named_parameters()]
+        self.params = [p for _, p in policy.named_parameters()]
+        self.average: list[torch.Tensor] | None = None  # set by the first update
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """One step of the average, after an optimizer step."""
+        if self.average is None:
+            self.average = [p.detach().clone() for p in self.params]
+        else:
+            torch._foreach_lerp_(self.average, [p.detach() for p in self.params], 1.0 - self.decay)
+
+    @contextlib.contextmanager
+    def applied(self) -> Iterator[None]:
+        """The average in the policy's parameters inside the block, the training weights back after it."""
+        if self.average is None:  # nothing averaged yet (an evaluation before the first step)
+            yield
+            return
+        saved = [p.detach().clone() for p in self.params]
+        with torch.no_grad():
+            torch._foreach_copy_([p.data for p in self.params], self.average)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                torch._foreach_copy_([p.data for p in self.params], saved)
+
+    @torch.no_grad()
+    def keep(self) -> None:
+        """Leaves the average in the policy's parameters (after the last step: the policy trained)."""
+        if self.average is not None:
+            torch._foreach_copy_([p.data for p in self.params], self.average)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"decay": self.decay,
+                "average": None if self.average is None else dict(zip(self.names, self.average, strict=True))}
+
+    def load_state_dict(self, state: Mapping[str, Any] | None) -> None:
+        """Restores :meth:`state_dict`'s output.
+
+        Raises:
+            KeyError: the checkpoint holds no average (it was written without ``optim.ema``), or not for these
+                parameters.
+        """
+        if state is None:
+            raise KeyError("the checkpoint holds no moving average of the weights (written without optim.ema)")
+        average = state["average"]
+        if average is None:
+            self.average = None
+            return
+        if sorted(average) != sorted(self.names):
+            raise KeyError(f"the checkpoint's moving average holds other parameters ({sorted(average)[:3]} ...)")
+        self.average = [average[n].clone().to(p.device, p.dtype) for n, p in zip(self.names, self.params,
+                                                                                 strict=True)]
+
+
 def train_policy(
     policy,
     loss,
@@ -1063,8 +1156,13 @@ def train_policy(
     config: Mapping[str, Any] | None = None,
     optimizer: str = "adam",
     weight_decay: float = 0.0,
+    ema_decay: float = 0.0,
 ) -> list[dict]:
     """The training loop: sample, loss, step; periodic eval, logging and checkpoints.
+
+    ``ema_decay > 0`` (``optim.ema``): every evaluation (``eval_fn``: validation, snapshots, eval rollouts) sees a
+    moving average of the weights (:class:`WeightAverage`), training goes on from the weights themselves, and the
+    policy returned holds the average.
 
     With ``resume`` and a checkpoint in ``run_dir``, training continues from it with the same
     RNG state, so a run interrupted and resumed takes exactly the same steps as one that was not.
@@ -1082,11 +1180,12 @@ def train_policy(
         optim = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=weight_decay)
     else:
         raise ValueError(f"optimizer={optimizer!r}; use 'adam' or 'adamw'.")
+    ema = WeightAverage(policy, ema_decay) if ema_decay else None
     ckpt = run_dir / "checkpoint.pt" if run_dir is not None else None
     start, history, eval_pending = 0, [], False
     if resume and ckpt is not None and ckpt.exists():
         start, history, eval_pending = load_checkpoint(ckpt, policy=policy, loss=loss, optim=optim, lr=lr,
-                                                       config=config)
+                                                       config=config, ema=ema)
         logger.info("resumed from %s at step %d%s", ckpt, start,
                     " (its evaluation was interrupted: it runs first)" if eval_pending else "")
     step = start
@@ -1097,13 +1196,13 @@ def train_policy(
     def save() -> None:
         if ckpt is not None:
             save_checkpoint(ckpt, step=step, policy=policy, loss=loss, optim=optim, history=history, config=config,
-                            rng=rng_before_eval, eval_pending=rng_before_eval is not None)
+                            rng=rng_before_eval, eval_pending=rng_before_eval is not None, ema=ema)
 
     def evaluate() -> None:
         nonlocal rng_before_eval
         rng_before_eval = GlobalRNGState().state_dict()
         try:
-            with stopper.interruptible():
+            with stopper.interruptible(), (ema.applied() if ema is not None else contextlib.nullcontext()):
                 record = eval_fn(step)
         except BaseException as err:  # a signal may surface as another error inside the env/tensordict
             if stopper.requested is None:
@@ -1129,6 +1228,8 @@ def train_policy(
                 total = loss_total(out)
                 total.backward()
                 optim.step()
+                if ema is not None:
+                    ema.update()
                 step += 1
                 bar.update(1)
                 if log_fn is not None and (step % 100 == 0 or step == steps):
@@ -1148,6 +1249,8 @@ def train_policy(
         if stopper.requested is not None:  # a signal during the last step or the final save
             logger.warning("interrupted after the last step (%d): the checkpoint is written", step)
             raise KeyboardInterrupt(f"signal {stopper.requested}")
+    if ema is not None and step == steps:  # the trained policy is the average (the checkpoint keeps both)
+        ema.keep()
     return history
 
 
@@ -1561,7 +1664,8 @@ def holdout_table(ds: Dataset, cfg: Mapping[str, Any], seed: int, progress: bool
             return {}
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
-                     eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False)
+                     eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False,
+                     **optim_options(cfg, "mlp_bc"))
         weight_sum += n_held
         closed_weight += n_cl
         logger.info("holdout fold %d/%d: %d held-out rows from %d episodes%s", f + 1, num_folds, n_held,
@@ -1671,7 +1775,7 @@ def holdout_step_errors(ds: Dataset, cfg: Mapping[str, Any], seed: int, method: 
 
         train_policy(policy, loss, rb, steps=int(cfg["optim"]["steps"]), lr=float(cfg["optim"]["lr"]),
                      eval_fn=fold_errors, eval_interval=int(sel["interval"]), progress=progress, resume=False,
-                     **backbone_optimizer(cfg, method))
+                     **optim_options(cfg, method))
         weight_sum += n_held
         logger.info("holdout fold %d/%d (%s): %d held-out rows from %d episodes", f + 1, num_folds, method,
                     n_held, int(episodes[held].unique().numel()))
@@ -1966,6 +2070,13 @@ def backbone_optimizer(cfg: Mapping[str, Any], method: str) -> dict[str, Any]:
     if method in BET_METHODS:
         return {"optimizer": "adamw", "weight_decay": float(cfg["backbone"].get("weight_decay", 2e-4))}
     return {}
+
+
+def optim_options(cfg: Mapping[str, Any], method: str) -> dict[str, Any]:
+    """Every ``train_policy`` keyword the config decides besides steps and lr: the optimizer
+    (:func:`backbone_optimizer`) and ``optim.ema``. Every place the recipe trains (the run, the holdout folds, the
+    benchmark grids) passes these, so a setting means the same wherever a network is trained."""
+    return {**backbone_optimizer(cfg, method), "ema_decay": float((cfg.get("optim") or {}).get("ema", 0.0))}
 
 
 def _unwrap(policy):
