@@ -898,17 +898,33 @@ def test_choice_stability_redoes_the_pooled_choice_without_each_seed():
     assert "**1 of 1** cells (a raced choice" in line
 
 
-def test_select_jobs_take_an_action_horizon_and_the_report_keeps_chunked_rows_apart():
+SELECT_CELL = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "key", "section", "default", "bad", "bad_message"),
+    [("--action-horizon", "8", '"action_horizon": 8', "network", 1, "0", "--action-horizon 0: pass 1"),
+     ("--ema", "0.999", '"ema": 0.999', "optim", 0.0, "1.0", "--ema 1.0: pass a decay in")],
+)
+def test_a_select_setting_joins_the_job_key_only_away_from_its_default(flag, value, key, section, default, bad,
+                                                                       bad_message):
+    """Old keys stay valid; the job's config takes the value; a bad value and another grid are refused."""
     parse = benchmark.build_parser().parse_args
-    cell = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
-    plain, chunked = benchmark._jobs(parse(cell))[0], benchmark._jobs(parse([*cell, "--action-horizon", "8"]))[0]
-    assert "action_horizon" not in plain["key"] and '"action_horizon": 8' in chunked["key"]  # old keys stay valid
-    assert benchmark._select_cfg(chunked)["network"]["action_horizon"] == 8
-    assert benchmark._select_cfg(plain)["network"]["action_horizon"] == 1
-    with pytest.raises(SystemExit, match="--action-horizon 0: pass 1"):
-        benchmark._jobs(parse([*cell, "--action-horizon", "0"]))
-    with pytest.raises(SystemExit, match="--action-horizon 4 is a setting of the select grid .* not of --grid norms"):
-        benchmark._jobs(parse(["--grid", "norms", "--action-horizon", "4"]))
+    plain, other = benchmark._jobs(parse(SELECT_CELL))[0], benchmark._jobs(parse([*SELECT_CELL, flag, value]))[0]
+    name = key.split('"')[1]
+    assert f'"{name}"' not in plain["key"] and key in other["key"]
+    assert benchmark._select_cfg(other)[section][name] == float(value)
+    assert benchmark._select_cfg(plain)[section][name] == default
+    with pytest.raises(SystemExit, match=bad_message):
+        benchmark._jobs(parse([*SELECT_CELL, flag, bad]))
+    with pytest.raises(SystemExit, match=f"{flag} {value}.* is a setting of the select grid .* not of --grid norms"):
+        benchmark._jobs(parse(["--grid", "norms", flag, value]))
+
+
+def test_the_report_keeps_chunked_rows_apart():
+    parse = benchmark.build_parser().parse_args
+    plain = benchmark._jobs(parse(SELECT_CELL))[0]
+    chunked = benchmark._jobs(parse([*SELECT_CELL, "--action-horizon", "8"]))[0]
     # a chunked row is read from its job's key, and its MLP-BC is not taken for the unchunked baseline's
     row = {"job_key": chunked["key"]}
     assert benchmark_report._action_horizon(row) == 8 and benchmark_report._action_horizon({"job_key": plain["key"]}) == 1
@@ -942,18 +958,12 @@ def test_the_horizon_is_chosen_on_pooled_validation_never_on_the_eval_scores(val
     assert benchmark_report._horizon_choice_section([r for r in rows if benchmark_report._action_horizon(r) == 8]) == []
 
 
-def test_select_jobs_take_a_weight_average_and_the_report_keeps_its_rows_apart():
+def test_the_report_keeps_rows_with_averaged_weights_apart():
     parse = benchmark.build_parser().parse_args
-    cell = ["--grid", "select", "--tasks", "door-human", "--val-episodes", "10"]
-    plain, averaged = benchmark._jobs(parse(cell))[0], benchmark._jobs(parse([*cell, "--ema", "0.999"]))[0]
-    assert '"ema"' not in plain["key"] and '"ema": 0.999' in averaged["key"]  # old keys stay valid
-    assert benchmark._select_cfg(averaged)["optim"]["ema"] == 0.999
-    assert benchmark._select_cfg(plain)["optim"]["ema"] == 0.0
-    for bad in ("1.0", "-0.5"):
-        with pytest.raises(SystemExit, match=f"--ema {float(bad)}: pass a decay in"):
-            benchmark._jobs(parse([*cell, "--ema", bad]))
-    with pytest.raises(SystemExit, match="--ema 0.9 is a setting of the select grid .* not of --grid norms"):
-        benchmark._jobs(parse(["--grid", "norms", "--ema", "0.9"]))
+    plain = benchmark._jobs(parse(SELECT_CELL))[0]
+    averaged = benchmark._jobs(parse([*SELECT_CELL, "--ema", "0.999"]))[0]
+    with pytest.raises(SystemExit, match="--ema -0.5: pass a decay in"):
+        benchmark._jobs(parse([*SELECT_CELL, "--ema", "-0.5"]))
     assert benchmark_report._ema({"job_key": averaged["key"]}) == 0.999
     assert benchmark_report._ema({"job_key": plain["key"]}) == 0.0 and benchmark_report._ema({"ema": 0.99}) == 0.99
     cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
