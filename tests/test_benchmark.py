@@ -921,19 +921,23 @@ def test_a_select_setting_joins_the_job_key_only_away_from_its_default(flag, val
         benchmark._jobs(parse(["--grid", "norms", flag, value]))
 
 
-def test_the_report_keeps_chunked_rows_apart():
+@pytest.mark.parametrize(("flag", "value", "reader", "at", "default"),
+                         [("--action-horizon", "8", "_action_horizon", -1, 1), ("--ema", "0.999", "_ema", -2, 0.0)])
+def test_the_report_keeps_the_rows_of_a_select_setting_apart(flag, value, reader, at, default):
+    """A chunked or averaged row is read from its job's key, gets its own section, and its MLP-BC is never taken for
+    the plain baseline's."""
     parse = benchmark.build_parser().parse_args
     plain = benchmark._jobs(parse(SELECT_CELL))[0]
-    chunked = benchmark._jobs(parse([*SELECT_CELL, "--action-horizon", "8"]))[0]
-    # a chunked row is read from its job's key, and its MLP-BC is not taken for the unchunked baseline's
-    row = {"job_key": chunked["key"]}
-    assert benchmark_report._action_horizon(row) == 8 and benchmark_report._action_horizon({"job_key": plain["key"]}) == 1
+    other = benchmark._jobs(parse([*SELECT_CELL, flag, value]))[0]
+    read = getattr(benchmark_report, reader)
+    assert read({"job_key": other["key"]}) == float(value) and read({"job_key": plain["key"]}) == default
     cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
     base = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc")
     rows = [dict(base, key="a", job_key=plain["key"], normalized_mean=2.0),
-            dict(base, key="b", job_key=chunked["key"], normalized_mean=9.0)]
+            dict(base, key="b", job_key=other["key"], normalized_mean=9.0)]
     groups = benchmark_report._select_groups(rows, "none")
-    assert [g[-1] for g, _ in groups] == [1, 8] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
+    assert [g[at] for g, _ in groups] == [default, float(value)]
+    assert [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
     assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows)] == ["a"]
     assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows[::-1])] == ["a"]  # whichever comes first
 
@@ -958,27 +962,19 @@ def test_the_horizon_is_chosen_on_pooled_validation_never_on_the_eval_scores(val
     assert benchmark_report._horizon_choice_section([r for r in rows if benchmark_report._action_horizon(r) == 8]) == []
 
 
-def test_the_report_keeps_rows_with_averaged_weights_apart():
+def test_averaged_rows_name_their_decay_and_stay_out_of_the_horizon_choice():
     parse = benchmark.build_parser().parse_args
-    plain = benchmark._jobs(parse(SELECT_CELL))[0]
     averaged = benchmark._jobs(parse([*SELECT_CELL, "--ema", "0.999"]))[0]
     with pytest.raises(SystemExit, match="--ema -0.5: pass a decay in"):
         benchmark._jobs(parse([*SELECT_CELL, "--ema", "-0.5"]))
-    assert benchmark_report._ema({"job_key": averaged["key"]}) == 0.999
-    assert benchmark_report._ema({"job_key": plain["key"]}) == 0.0 and benchmark_report._ema({"ema": 0.99}) == 0.99
+    assert benchmark_report._ema({"ema": 0.99}) == 0.99  # the row's own field first
     cell_d = {"task": "door-human", "num_episodes": None, "num_steps": None}
-    base = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc")
-    rows = [dict(base, key="a", job_key=plain["key"], normalized_mean=2.0),
-            dict(base, key="b", job_key=averaged["key"], normalized_mean=9.0)]
-    groups = benchmark_report._select_groups(rows, "none")
-    assert [g[-2] for g, _ in groups] == [0.0, 0.999] and [[r["key"] for r in m] for _, m in groups] == [["a"], ["b"]]
-    assert [r["key"] for r in benchmark_report._baseline_norm_rows(rows[::-1])] == ["a"]  # not the baseline's
-    section = benchmark_report._select_section([dict(rows[1], normalized_per_episode=[9.0], success_rate=0.0,
-                                                     seconds=1.0, steps=10)], {}, default=True)
+    row = dict(grid="select", cell=cell_d, input_norm="none", val_scheme="per_seed", seed=0, method="mlp_bc",
+               key="b", job_key=averaged["key"], normalized_mean=9.0, normalized_per_episode=[9.0], success_rate=0.0,
+               seconds=1.0, steps=10)
+    section = benchmark_report._select_section([row], {}, default=True)
     assert section[0].endswith("; weights averaged, decay 0.999)") and "--ema 0.999" in section[2]
     # the horizon choice compares variants without the average only
-    variant = dict(base, method="mcnn_interp_rollout", pooled_validation={"k=1,lamda=0": 1.0},
-                   normalized_per_episode=[1.0], normalized_mean=1.0, success_rate=0.0, seconds=1.0, steps=10)
-    rows = [dict(variant, job_key=averaged["key"]),
-            dict(variant, job_key=json.dumps({"grid": "select", "action_horizon": 8, "ema": 0.999}))]
+    variant = dict(row, method="mcnn_interp_rollout", pooled_validation={"k=1,lamda=0": 1.0})
+    rows = [variant, dict(variant, job_key=json.dumps({"grid": "select", "action_horizon": 8, "ema": 0.999}))]
     assert benchmark_report._horizon_choice_section(rows) == []
