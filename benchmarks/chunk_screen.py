@@ -129,7 +129,7 @@ def main(argv=None) -> None:
         for decay, played in ((0.0, net), *(((a.ema, averaged.module),) if averaged is not None else ())):
             r = evaluate(ChunkPolicy(played), task, episodes=a.val_episodes, seed=val_seed)
             rec = dict(task=a.task, n=a.num_episodes or a.num_steps, H=horizon, m=a.m, open_loop=a.open_loop, seed=a.seed,
-                       step=step, val=r.normalized_mean, success=r.success_rate, sec=r.seconds,
+                       step=step, val=r.score, score_name=r.score_name, success=r.success_rate, sec=r.seconds,
                        **({"K": window} if window > 1 else {}), **({"ema": decay} if a.ema else {}))
             print(json.dumps(rec), flush=True)
             with open(a.out, "a") as f:
