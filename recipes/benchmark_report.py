@@ -656,12 +656,14 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     de10 = json.dumps({"task": "door-expert", "num_episodes": 10}, sort_keys=True)
     if (de10, "mlp_bc") in results and default:
         v = results[(de10, "mlp_bc")][0]["mean"]
-        if horizon == 1:
+        if horizon == 1 and not ema:
             lines.append(f"- Default MLP-BC (input {own_norm}) at door-expert 10 demos: **{_fmt(v)}** (target >= 103, the peer's "
                          f"d3rlpy BC): {'met' if v >= 103 else 'missed'}.")
-        else:  # the target is the default's (one action); this row is another policy
-            lines.append(f"- MLP-BC with action chunks of {horizon} (input {own_norm}; not the recipe's default, which "
-                         f"predicts one action) at door-expert 10 demos: **{_fmt(v)}**, {'at or above' if v >= 103 else 'below'} "
+        else:  # the target is the default's (one action, the weights themselves); this row is another policy
+            what = (f"action chunks of {horizon}" if horizon != 1 else f"its weights averaged (decay {ema:g})")
+            default_is = ("predicts one action" if horizon != 1 else "uses the weights themselves")
+            lines.append(f"- MLP-BC with {what} (input {own_norm}; not the recipe's default, which "
+                         f"{default_is}) at door-expert 10 demos: **{_fmt(v)}**, {'at or above' if v >= 103 else 'below'} "
                          "the peer's level (103) that the target asks of the default.")
         peer = _peer_eval_scores(PEER_CACHE, "door-expert", 10)
         if peer:

@@ -974,6 +974,11 @@ def test_averaged_rows_name_their_decay_and_stay_out_of_the_horizon_choice():
                seconds=1.0, steps=10)
     section = benchmark_report._select_section([row], {}, default=True)
     assert section[0].endswith("; weights averaged, decay 0.999)") and "--ema 0.999" in section[2]
+    # at door-expert 10 its MLP-BC is reported beside the default's target, never as the default
+    de10 = dict(row, cell={"task": "door-expert", "num_episodes": 10}, normalized_per_episode=[104.0])
+    text = "\n".join(benchmark_report._select_section([de10], {}, default=True))
+    assert "Default MLP-BC" not in text
+    assert "MLP-BC with its weights averaged (decay 0.999) (input none; not the recipe's default" in text
     # the horizon choice compares variants without the average only
     variant = dict(row, method="mcnn_interp_rollout", pooled_validation={"k=1,lamda=0": 1.0})
     rows = [variant, dict(variant, job_key=json.dumps({"grid": "select", "action_horizon": 8, "ema": 0.999}))]
