@@ -193,6 +193,11 @@ def test_a_backbone_refuses_a_horizon_list_with_chunks(tmp_path):
         utils.validate_config(cfg)
 
 
+def test_the_horizons_are_tried_shortest_first_whatever_their_order():
+    assert utils.horizon_candidates({"network": {"action_horizon": [8, 1, 4]}}) == [1, 4, 8]
+    assert utils.horizon_candidates({"network": {"action_horizon": 8}}) is None
+
+
 def test_one_run_takes_one_horizon(datasets_path, tmp_path):
     with pytest.raises(ValueError, match=r"'network.action_horizon' is a list \[1, 8\]: one training run takes one"):
         utils.make_dataset(_cfg(tmp_path, horizon=[1, 8]))

@@ -56,7 +56,7 @@ def run(cfg) -> dict:
             log.info("action horizon %d: validation score %.2f", h, scores[h])
             if logger is not None:
                 logger.log_scalar("select/horizon_validation_score", scores[h], step=h)
-            if policy is None or scores[h] > scores[info["action_horizon"]]:  # a tie keeps the shorter (listed first)
+            if policy is None or scores[h] > scores[info["action_horizon"]]:  # a tie keeps the shorter (sorted first)
                 policy, ds, info = candidate, candidate_ds, {**candidate_info, "action_horizon": h}
         info["action_horizon_selection"] = {"validation_scores": {str(h): v for h, v in scores.items()},
                                             "chosen": info["action_horizon"],

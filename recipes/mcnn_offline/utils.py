@@ -638,7 +638,7 @@ def horizon_candidates(cfg: Mapping[str, Any]) -> list[int] | None:
     seeds"), for one training seed.
     """
     value = (cfg.get("network") or {}).get("action_horizon")
-    return [int(h) for h in value] if isinstance(value, (list, tuple)) else None
+    return sorted(int(h) for h in value) if isinstance(value, (list, tuple)) else None  # shortest first: ties keep it
 
 
 def with_action_horizon(cfg: Mapping[str, Any], horizon: int) -> dict:
