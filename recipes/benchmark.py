@@ -62,6 +62,7 @@ from benchmark_grid import (  # it also puts recipes/mcnn_offline on sys.path: t
     _base_cfg,
     _cell_name,
     _cells,
+    _custom_cells,
     _eval_episodes,
 )
 from benchmark_report import write_report
@@ -92,21 +93,6 @@ def _set(cfg: dict, dotted: str, value) -> None:
     for p in path:
         node = node[p]
     node[last] = value
-
-
-def _custom_cells(args) -> list[dict] | None:
-    """Cells from the command line (``--tasks`` with ``--num-episodes`` or ``--num-steps``), for any task or Minari id."""
-    if not args.tasks:
-        return None
-    if args.num_episodes and args.num_steps:
-        raise SystemExit("pass --num-episodes or --num-steps, not both")
-    cells = []
-    for task in args.tasks:
-        if args.num_steps:
-            cells += [{"task": task, "num_steps": n} for n in args.num_steps]
-        else:
-            cells += [{"task": task, "num_episodes": n} for n in (args.num_episodes or [None])]
-    return cells
 
 
 # key fields that joined later: left out of a key when None, so that the rows cached before them keep their keys
@@ -571,6 +557,7 @@ def main(argv=None) -> None:
         args.steps, args.seeds, args.adroit_episodes, args.maze_episodes, args.val_episodes = 2000, [0], 10, 10, 5
         args.cache = args.cache.with_name("grid_quick.jsonl")
         args.out = args.out.with_name("results_quick.md")
+    args.main_cache = args.cache if args.quick else main_cache  # the report's header names it
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     os.environ.setdefault("MINARI_DATASETS_PATH", str(ROOT / "data_cache" / "minari"))
     command = "python recipes/benchmark.py " + " ".join(argv if argv is not None else sys.argv[1:])

@@ -59,6 +59,26 @@ def _cells(grid: str, quick: bool) -> list[dict]:
     return cells
 
 
+def _custom_cells(args) -> list[dict] | None:
+    """Cells from the command line (``--tasks`` with ``--num-episodes`` or ``--num-steps``), for any task or Minari id."""
+    if not args.tasks:
+        return None
+    if args.num_episodes and args.num_steps:
+        raise SystemExit("pass --num-episodes or --num-steps, not both")
+    cells = []
+    for task in args.tasks:
+        if args.num_steps:
+            cells += [{"task": task, "num_steps": n} for n in args.num_steps]
+        else:
+            cells += [{"task": task, "num_episodes": n} for n in (args.num_episodes or [None])]
+    return cells
+
+
+def _planned_cells(grid: str, args) -> list[dict]:
+    """The cells a report expects: those of ``--tasks`` when the command line names any, else the grid's own."""
+    return (_custom_cells(args) if args is not None and getattr(args, "tasks", None) else None) or _cells(grid, False)
+
+
 def _base_cfg(args) -> dict:
     import yaml
 

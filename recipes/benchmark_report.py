@@ -36,6 +36,7 @@ from benchmark_grid import (
     _cell_name,
     _cells,
     _eval_episodes,
+    _planned_cells,
 )
 
 log = logging.getLogger("benchmark")
@@ -201,6 +202,60 @@ PEER_ROW_LABEL = {
 PEER_CACHE = ROOT / "benchmarks" / "results" / "peer_bc.jsonl"
 
 
+NEW_TASKS_DIR = ROOT / "benchmarks" / "results" / "new_tasks"  # the runner's --out-dir for tasks nothing was tuned on
+
+
+def _cell_flags(cell: dict) -> str:
+    """The runner's command-line flags for one cell."""
+    size = (f" --num-steps {cell['num_steps']}" if cell.get("num_steps") is not None
+            else f" --num-episodes {cell['num_episodes']}" if cell.get("num_episodes") is not None else "")
+    return f"--tasks {cell['task']}{size}"
+
+
+def _new_tasks_section(folder: Path, default_norm: str) -> list[str]:
+    """Cells of tasks no setting was tuned on: the main and select grids' rows of ``folder``'s cache (``--out-dir``).
+
+    Their rows live in their own cache, so the 15 cells' targets above never count them; the section repeats, for
+    these cells, the main grid's table and the select grid's (its targets included) with the same code.
+    """
+    cache = folder / "grid.jsonl"
+    if not cache.exists():
+        return []
+    rows = [json.loads(line) for line in cache.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r["grid"] in ("main", "select")]
+    if not rows:
+        return []
+    cells = [json.loads(c) for c in sorted({json.dumps(r["cell"], sort_keys=True) for r in rows})]
+    where = folder.relative_to(ROOT) if folder.is_relative_to(ROOT) else folder
+    commands = "; ".join(
+        f"`python recipes/benchmark.py --grid main {_cell_flags(c)} --out-dir {where}`, then `python recipes/benchmark.py "
+        f"--grid select --input-norm {default_norm} --val-seeds per_seed --val-episodes 10 {_cell_flags(c)} "
+        f"--out-dir {where}`" for c in cells)
+    lines = ["## Tasks no setting was tuned on", "",
+             f"Cells: {', '.join(' '.join(_cell_name(c)) for c in cells)}. Every setting of both grids (the recipe's "
+             "defaults, the lambda and k candidates, the snapshot interval, the validation episodes) was fixed on the "
+             "cells above before these were run, and none was changed for them: they check the fixed recipe where it "
+             f"was never tuned. Commands: {commands} (its own report: `{where / 'results.md'}`). The rows are in "
+             f"`{where / 'grid.jsonl'}`, not in the main cache, so the targets above never count them.", ""]
+    main = [r for r in rows if r["grid"] == "main"]
+    rerun = f"python recipes/benchmark.py --grid main {_cell_flags(cells[0])} --out-dir {where}"
+    main_lines, _, by, _ = _main_section(main, rows, cells, default_norm, rerun=rerun)
+    body = main_lines + [""]
+    for group, members in _select_groups([r for r in rows if r["grid"] == "select"], default_norm):
+        body += _select_section(members, by, [], default=group[0] == default_norm, planned_cells=cells)
+    return lines + [("#" + line) if line.startswith("#") else line for line in body]
+
+
+DATA_SANITY = ROOT / "benchmarks" / "results" / "data_sanity.json"
+
+
+def _demo_score_at_horizon(path: Path, task: str) -> float | None:
+    """The normalized score of a dataset's own episodes over the eval horizon, from ``benchmarks/data_sanity.py``."""
+    if not path.exists():
+        return None
+    return json.loads(path.read_text()).get("datasets", {}).get(task, {}).get("episode_normalized_at_horizon")
+
+
 def _peer_eval_scores(path: Path, task: str, num_episodes: int) -> list[float]:
     """d3rlpy's BC scores on the eval seeds (``peer_bc.py --eval-seeds``), by training seed."""
     if not path.exists():
@@ -282,40 +337,22 @@ def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
     return lines + [""]
 
 
-def write_report(rows: list[dict], out: Path, command: str, args) -> None:
-    bb = [r for r in rows if r["grid"] == "backbones"]  # reported in their own section only
-    rows = [r for r in rows if r["grid"] != "backbones"]
-    main = [r for r in rows if r["grid"] == "main"]
-    lines = ["# Results", "",
-             "Every figure here was produced by the benchmark runner on this project's 2-core CPU machine and",
-             "is rebuilt from its cache (`benchmarks/results/grid.jsonl`) each time. Nothing is copied from the paper.", "",
-             "- Commands that fill the cache: `python recipes/benchmark.py --grid main --workers 2` (main grid) and",
-             "  `python recipes/benchmark.py --grid ablations --workers 2` (ablations); each skips the jobs already cached.",
-             f"- This report was written by: `{command}`", f"- Versions: {_versions()}",
-             f"- Generated: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
-             f"- Gradient steps per trained run: {sorted({r['steps'] for r in rows})} (Adam 3e-4, batch 256, 256-256 MLP)",
-             f"- Eval episode seeds start at {EVAL_SEED} (the same for every method of a cell); the variant's lambda is",
-             f"  chosen on validation seeds starting at {VAL_SEED}, from {INTERP_LAMBDAS}.",
-             "- Score: D4RL normalized score x100 (PointMaze: references from the dataset metadata: random policy and",
-             "  noiseless planner). `±` is the standard error over all eval episodes of all seeds; the per-seed means follow.",
-             "- Memory diagnostics: `w train` is the mean w over the training points (a fixed sample of 20,000 of them when",
-             "  there are more; rows cached before that change used every point); the eval columns cover every step of",
-             "  every eval episode. `median d eval` is the median distance to the nearest memory on those steps.",
-             f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
-             ""]
+def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict], default_norm: str,
+                  rerun: str = "python recipes/benchmark.py --grid main --workers 2") -> tuple[list[str], list, dict, dict]:
+    """The main grid's table: its lines, cells, rows by (cell, method) and per-(cell, method) statistics."""
+    lines = []
     cells, by = _group(main)
-    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
     norms_default: dict = {}  # MLP-BC at the recipe's input normalization (the norms grid), beside the old rows
     for r in rows:
         if r["grid"] == "norms" and r.get("input_norm") == default_norm:
             norms_default.setdefault(json.dumps(r["cell"], sort_keys=True), []).append(r)
-    planned = [json.dumps(c, sort_keys=True) for c in _cells("main", False)]
+    planned = [json.dumps(c, sort_keys=True) for c in planned_cells]
     complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
                 and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in complete]
     lines += ["## Main grid", "",
               f"Cells complete (every method, 3 training seeds): **{len(complete)} of {len(planned)}**."
-              + (f" Not yet run or partial: {', '.join(missing)}. `python recipes/benchmark.py --grid main --workers 2` "
+              + (f" Not yet run or partial: {', '.join(missing)}. `{rerun}` "
                  "continues from the cache." if missing else ""), "",
               "| task | data | method | score ± se | per-seed means | success | w train | w eval | eval w>0.01 | eval w>0.5 | median d eval | s/run |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -336,14 +373,52 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
+    return lines, cells, by, summary
+
+
+def _cache_name(args) -> str:
+    """The cache a report is rebuilt from, relative to the project when it lies inside it."""
+    cache = Path(getattr(args, "main_cache", None) or getattr(args, "cache", None) or ROOT / "benchmarks" / "results" / "grid.jsonl").resolve()
+    return str(cache.relative_to(ROOT) if cache.is_relative_to(ROOT) else cache)
+
+
+def write_report(rows: list[dict], out: Path, command: str, args) -> None:
+    bb = [r for r in rows if r["grid"] == "backbones"]  # reported in their own section only
+    rows = [r for r in rows if r["grid"] != "backbones"]
+    main = [r for r in rows if r["grid"] == "main"]
+    lines = ["# Results", "",
+             "Every figure here was produced by the benchmark runner on this project's 2-core CPU machine and",
+             f"is rebuilt from its cache (`{_cache_name(args)}`) each time. Nothing is copied from the paper.", "",
+             "- Commands that fill the cache: `python recipes/benchmark.py --grid main --workers 2` (main grid) and",
+             "  `python recipes/benchmark.py --grid ablations --workers 2` (ablations); each skips the jobs already cached.",
+             f"- This report was written by: `{command}`", f"- Versions: {_versions()}",
+             f"- Generated: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+             f"- Gradient steps per trained run: {sorted({r['steps'] for r in rows})} (Adam 3e-4, batch 256, 256-256 MLP)",
+             f"- Eval episode seeds start at {EVAL_SEED} (the same for every method of a cell); the variant's lambda is",
+             f"  chosen on validation seeds starting at {VAL_SEED}, from {INTERP_LAMBDAS}.",
+             "- Score: D4RL normalized score x100 (PointMaze: references from the dataset metadata: random policy and",
+             "  noiseless planner). `±` is the standard error over all eval episodes of all seeds; the per-seed means follow.",
+             "- Memory diagnostics: `w train` is the mean w over the training points (a fixed sample of 20,000 of them when",
+             "  there are more; rows cached before that change used every point); the eval columns cover every step of",
+             "  every eval episode. `median d eval` is the median distance to the nearest memory on those steps.",
+             f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
+             ""]
+    default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
+    main_lines, cells, by, summary = _main_section(main, rows, _planned_cells("main", args), default_norm)
+    lines += main_lines
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
     norm_rows = _baseline_norm_rows(rows)
     for group, members in _select_groups(sel_rows, default_norm):
-        lines += _select_section(members, by, norm_rows, default=group[0] == default_norm)
+        lines += _select_section(members, by, norm_rows, default=group[0] == default_norm,
+                                 planned_cells=_planned_cells("select", args))
     lines += _horizon_choice_section(sel_rows)
-    lines += _peer_section(PEER_CACHE, default_norm)
-    lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
+    # a report of another folder's cache (--out-dir) leaves out the sections read from the project's own files
+    project = args is None or getattr(args, "out_dir", None) is None
+    if project:
+        lines += _new_tasks_section(NEW_TASKS_DIR, default_norm)
+        lines += _peer_section(PEER_CACHE, default_norm)
+        lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
         lines += _early_stop_section(es, summary, by)
@@ -384,8 +459,9 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
             lines.append("")
     if bb:
         lines += _backbone_sections(bb, main, norm_rows)
-    lines += _rerun_section(main, bb)
-    lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
+    if project:
+        lines += _rerun_section(main, bb)
+        lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     _plots(cells, summary, main, out.parent)
@@ -555,7 +631,8 @@ def _val_rounds(row: dict) -> int:
     return _job_setting(row, "val_rounds")
 
 
-def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True) -> list[str]:
+def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), default: bool = True,
+                    planned_cells: list[dict] | None = None) -> list[str]:
     """The select grid: the k-NN variant chosen by rollout or by held-out episodes, against every baseline.
 
     ``norm_rows`` (the ``norms`` grid) add MLP-BC at other input normalizations; the targets compare the variant
@@ -567,7 +644,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
         norm_by.setdefault((json.dumps(r["cell"], sort_keys=True), f"mlp_bc_{r['input_norm']}"), []).append(r)
     own_norm = sel[0].get("input_norm", "isotropic")
     norm_keys = sorted({k for _, k in norm_by if k != f"mlp_bc_{own_norm}"})  # its own MLP-BC row is the select job's
-    planned = [json.dumps(c, sort_keys=True) for c in _cells("select", False)]
+    planned = [json.dumps(c, sort_keys=True) for c in (planned_cells or _cells("select", False))]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in cells]
     first = sel[0]
     scheme = first.get("val_scheme", "shared")
@@ -671,6 +748,15 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             lines.append(f"  - d3rlpy's BC on the same eval seeds, measured here (`benchmarks/peer_bc.py --eval-seeds`): "
                          f"{_fmt(float(np.mean(peer)))} ± {_fmt(se)} over {len(peer)} training seeds "
                          f"({', '.join(_fmt(x) for x in peer)}).")
+        es_rows = [(what, results[(de10, key)][0]["mean"]) for key, what in
+                   (("mlp_bc_es", "by validation rollouts, `select.mode=rollout`"),
+                    ("mlp_bc_es_holdout", "by held-out demos, `select.mode=holdout`")) if (de10, key) in results]
+        if horizon == 1 and not ema and es_rows:
+            lines.append("  - The row above is the last step, as d3rlpy's BC returns it. `train.py method=mlp_bc` stops "
+                         "early by default (`select.early_stop: true`); the same rule at this grid's snapshots (every "
+                         f"{sel[0].get('select_interval', 2000)} steps; the recipe's `select.interval` is 1000) scores "
+                         + "; ".join(f"**{_fmt(v)}** {what}" for what, v in es_rows)
+                         + " (the early-stopped rows of the table).")
     if (de10, "mlp_bc_none") in results and own_norm != "none":
         v = results[(de10, "mlp_bc_none")][0]["mean"]
         lines.append(f"- MLP-BC with input `none` (d3rlpy's setting) at door-expert 10 demos: **{_fmt(v)}** "
@@ -706,6 +792,11 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             v = results[(dh, f"mcnn_interp_{mode}")][0]["mean"]
             lines.append(f"- door-human, variant ({mode}): **{_fmt(v)}** (target >= 15, IBC's published figure): "
                          f"{'met' if v >= 15 else 'missed'}.")
+    demo = _demo_score_at_horizon(DATA_SANITY, "door-human")
+    if demo is not None and any((dh, f"mcnn_interp_{m}") in results for m in ("rollout", "holdout")):
+        lines.append(f"  - For scale: the 25 demonstrations themselves score **{_fmt(demo)}** over their first "
+                     "200 steps, the eval horizon (their full length, 223-300 steps, scores more; "
+                     "`benchmarks/data_sanity.py`, `benchmarks/results/data_sanity.json`).")
     gaps = [results[(c, "mcnn_interp_rollout")][0]["mean"] - results[(c, "mcnn_interp_holdout")][0]["mean"]
             for c in cells if (c, "mcnn_interp_rollout") in results and (c, "mcnn_interp_holdout") in results]
     if gaps:

@@ -983,3 +983,45 @@ def test_averaged_rows_name_their_decay_and_stay_out_of_the_horizon_choice():
     variant = dict(row, method="mcnn_interp_rollout", pooled_validation={"k=1,lamda=0": 1.0})
     rows = [variant, dict(variant, job_key=json.dumps({"grid": "select", "action_horizon": 8, "ema": 0.999}))]
     assert benchmark_report._horizon_choice_section(rows) == []
+
+
+def test_a_new_task_cache_gets_its_own_section_with_the_same_figures(cached_rows, tmp_path, monkeypatch):
+    """A cell run with --out-dir (a task nothing was tuned on) is reported from its own cache, never counted above."""
+    cell = {"task": "pointmaze-umaze", "num_steps": 10_000}
+    rows = [r for r in cached_rows if r["cell"] == cell and r["grid"] in ("main", "select")
+            and (r["grid"] == "main" or r.get("input_norm") == "none" and r.get("val_scheme") == "per_seed"
+                 and not any(r.get(k) for k in ("val_rounds", "action_horizon", "ema", "holdout_criterion")))
+            and "criterion" not in json.dumps(r.get("key", ""))]
+    assert {r["grid"] for r in rows} == {"main", "select"}
+    folder = tmp_path / "new_tasks"
+    folder.mkdir()
+    (folder / "grid.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    lines = benchmark_report._new_tasks_section(folder, "none")
+    text = "\n".join(lines)
+    assert lines[0] == "## Tasks no setting was tuned on"
+    assert "### Main grid" in text and "\n## Main grid" not in text  # headings one level down
+    assert "Cells complete (every method, 3 training seeds): **1 of 1**." in text
+    assert "Cells done: **1 of 1**." in text
+    assert "--tasks pointmaze-umaze --num-steps 10000" in text
+    # the 1-NN row's figure is the one computed from the rows themselves
+    nn1 = np.concatenate([r["normalized_per_episode"] for r in rows if r["method"] == "nn1"])
+    line = next(x for x in lines if x.startswith("| pointmaze-umaze | 10k steps | 1-NN |"))
+    assert float(re.search(r"\| ([-\d.]+) ± ", line).group(1)) == pytest.approx(nn1.mean(), abs=0.051)
+    # the project report includes the section; a report of the folder itself (--out-dir) leaves out the project's
+    monkeypatch.setattr(benchmark_report, "NEW_TASKS_DIR", folder)
+    out = tmp_path / "results.md"
+    benchmark_report.write_report(cached_rows, out, "python recipes/benchmark.py --report-only", None)
+    assert "## Tasks no setting was tuned on" in out.read_text()
+    benchmark.main(["--report-only", "--tasks", "pointmaze-umaze", "--num-steps", "10000", "--out-dir", str(folder)])
+    own_text = (folder / "results.md").read_text()
+    assert f"rebuilt from its cache (`{folder / 'grid.jsonl'}`)" in own_text
+    assert "Cells complete (every method, 3 training seeds): **1 of 1**." in own_text
+    assert "## Tasks no setting was tuned on" not in own_text and "## MLP-BC against the peer's BC" not in own_text
+
+
+def test_planned_cells_follow_the_command_line():
+    args = benchmark.build_parser().parse_args(["--tasks", "pointmaze-large", "--num-steps", "10000", "100000"])
+    assert benchmark_report._planned_cells("select", args) == [
+        {"task": "pointmaze-large", "num_steps": 10_000}, {"task": "pointmaze-large", "num_steps": 100_000}]
+    assert benchmark_report._planned_cells("select", None) == benchmark_report._cells("select", False)
+    assert len(benchmark_report._planned_cells("main", benchmark.build_parser().parse_args([]))) == 15
