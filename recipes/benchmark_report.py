@@ -764,7 +764,7 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     required = ("nn1", "vinn", "mlp_bc", "mlp_bc_es")
     for mode in ("rollout", "holdout"):
         m = f"mcnn_interp_{mode}"
-        at_least, above, misses = 0, 0, []
+        at_least, above, misses, close = 0, 0, [], 0
         n = 0
         for c in cells:
             if (c, m) not in results or not all((c, b) in results for b in required):
@@ -779,13 +779,16 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
             else:
                 misses.append(f"{' '.join(_cell_name(json.loads(c)))} ({_fmt(diff)} ± {_fmt(se)} against "
                               f"{best_b})")
+                close += bool(diff >= -se)
             if all(_paired(results[(c, m)][1], results[(c, b)][1])[0]
                    > _paired(results[(c, m)][1], results[(c, b)][1])[1] for b in base_keys):
                 above += 1
         lines.append(f"- Variant ({mode} selection) >= max(1-NN, VINN, MLP-BC at each input normalization measured, "
                      f"MLP-BC early-stopped by rollout and by holdout) in **{at_least} of {n}** cells (target: every cell); above all of them by "
                      f"more than one paired standard error in **{above}** (target: at least 3)."
-                     + (f" Misses: {'; '.join(misses)}." if misses else ""))
+                     + (f" Misses: {'; '.join(misses)}." if misses else "")
+                     + (f" Within one paired standard error of that baseline: {close} of the {len(misses)} "
+                        f"{'miss' if len(misses) == 1 else 'misses'}." if misses else ""))
     dh = json.dumps({"task": "door-human", "num_episodes": None}, sort_keys=True)
     for mode in ("rollout", "holdout"):
         if (dh, f"mcnn_interp_{mode}") in results:

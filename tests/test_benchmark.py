@@ -1025,3 +1025,25 @@ def test_planned_cells_follow_the_command_line():
         {"task": "pointmaze-large", "num_steps": 10_000}, {"task": "pointmaze-large", "num_steps": 100_000}]
     assert benchmark_report._planned_cells("select", None) == benchmark_report._cells("select", False)
     assert len(benchmark_report._planned_cells("main", benchmark.build_parser().parse_args([]))) == 15
+
+
+@pytest.mark.parametrize("offset, within", [(0.1, 1), (5.0, 0)])
+def test_select_targets_count_the_misses_within_one_paired_standard_error(cached_rows, offset, within):
+    """A baseline `offset` points above the variant on average, +-3 per episode: within one paired SE at 0.1 only."""
+    cell = {"task": "pointmaze-medium", "num_steps": 10_000}  # a cell where the rollout variant leads every baseline
+    sel = [r for r in cached_rows if r["grid"] == "select" and r["cell"] == cell and r.get("input_norm") == "none"
+           and r.get("val_scheme") == "per_seed" and "criterion" not in r["key"]
+           and not any(r.get(k) for k in ("val_rounds", "action_horizon", "ema"))]
+    if not sel:
+        pytest.skip("no select rows for pointmaze-medium 10k in the cache")
+    main_by = benchmark_report._group([r for r in cached_rows if r["grid"] == "main"])[1]
+    variant = [r for r in sel if r["method"] == "mcnn_interp_rollout"]
+    assert len(variant) == 3
+    def shifted(r):
+        eps = [x + offset + (3.0 if i % 2 else -3.0) for i, x in enumerate(r["normalized_per_episode"])]
+        return {**r, "grid": "norms", "method": "mlp_bc", "input_norm": "zscore", "normalized_per_episode": eps,
+                "normalized_mean": float(np.mean(eps))}
+    text = "\n".join(benchmark_report._select_section(sel, main_by, [shifted(r) for r in variant]))
+    line = next(x for x in text.splitlines() if x.startswith("- Variant (rollout selection)"))
+    assert "in **0 of 1** cells" in line and "against mlp_bc_zscore" in line
+    assert f"Within one paired standard error of that baseline: {within} of the 1 miss." in line
