@@ -376,6 +376,12 @@ def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict],
     return lines, cells, by, summary
 
 
+def _beside(out: Path, name: str) -> str:
+    """A file written beside the report ``out``, named relative to the project when it lies inside it."""
+    path = (out.parent / name).resolve()
+    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+
+
 def _cache_name(args) -> str:
     """The cache a report is rebuilt from, relative to the project when it lies inside it."""
     cache = Path(getattr(args, "main_cache", None) or getattr(args, "cache", None) or ROOT / "benchmarks" / "results" / "grid.jsonl").resolve()
@@ -427,7 +433,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
         lines += ["## Learning curves (training seed 0, 10 validation episodes per point)", "",
                   "Normalized score during training, on validation episode seeds (not the eval seeds). "
-                  "Plot: `docs/results_learning_curves.png`; scores against data size: `docs/results_scores.png`.", "",
+                  f"Plot: `{_beside(out, 'results_learning_curves.png')}`; scores against data size: "
+                  f"`{_beside(out, 'results_scores.png')}`.", "",
                   "| task | data | method | " + " | ".join(f"step {x}" for x in steps) + " |",
                   "|---|---|---|" + "---|" * len(steps)]
         for r in curves:
