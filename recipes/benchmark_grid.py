@@ -6,6 +6,7 @@ imported only by ``_task_family``, which reads a task's family through the recip
 from __future__ import annotations
 
 import functools
+import json
 import sys
 from pathlib import Path
 
@@ -74,9 +75,14 @@ def _custom_cells(args) -> list[dict] | None:
     return cells
 
 
-def _planned_cells(grid: str, args) -> list[dict]:
-    """The cells a report expects: those of ``--tasks`` when the command line names any, else the grid's own."""
-    return (_custom_cells(args) if args is not None and getattr(args, "tasks", None) else None) or _cells(grid, False)
+def _planned_cells(grid: str, args, rows: list[dict] = ()) -> list[dict]:
+    """The cells a report expects: those of ``--tasks`` when the command line names any; else, for a report of
+    another folder (``--out-dir``), the cells its rows of that grid hold; else the grid's own."""
+    if args is not None and getattr(args, "tasks", None):
+        return _custom_cells(args)
+    if args is not None and getattr(args, "out_dir", None) is not None:
+        return [json.loads(c) for c in sorted({json.dumps(r["cell"], sort_keys=True) for r in rows if r["grid"] == grid})]
+    return _cells(grid, False)
 
 
 def _base_cfg(args) -> dict:

@@ -410,14 +410,14 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
     default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
-    main_lines, cells, by, summary = _main_section(main, rows, _planned_cells("main", args), default_norm)
+    main_lines, cells, by, summary = _main_section(main, rows, _planned_cells("main", args, rows), default_norm)
     lines += main_lines
     lines += ["", *_targets(cells, summary, by), ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
     norm_rows = _baseline_norm_rows(rows)
     for group, members in _select_groups(sel_rows, default_norm):
         lines += _select_section(members, by, norm_rows, default=group[0] == default_norm,
-                                 planned_cells=_planned_cells("select", args))
+                                 planned_cells=_planned_cells("select", args, rows))
     lines += _horizon_choice_section(sel_rows)
     # a report of another folder's cache (--out-dir) leaves out the sections read from the project's own files
     project = args is None or getattr(args, "out_dir", None) is None

@@ -1025,6 +1025,12 @@ def test_planned_cells_follow_the_command_line():
         {"task": "pointmaze-large", "num_steps": 10_000}, {"task": "pointmaze-large", "num_steps": 100_000}]
     assert benchmark_report._planned_cells("select", None) == benchmark_report._cells("select", False)
     assert len(benchmark_report._planned_cells("main", benchmark.build_parser().parse_args([]))) == 15
+    # a report of another folder without --tasks expects the cells its rows hold
+    rows = [{"grid": "main", "cell": {"task": "pointmaze-large", "num_steps": 100_000}},
+            {"grid": "select", "cell": {"task": "pointmaze-large", "num_steps": 10_000}}]
+    folder = benchmark.build_parser().parse_args(["--out-dir", "elsewhere"])
+    assert benchmark_report._planned_cells("main", folder, rows) == [{"task": "pointmaze-large", "num_steps": 100_000}]
+    assert benchmark_report._planned_cells("select", folder, rows) == [{"task": "pointmaze-large", "num_steps": 10_000}]
 
 
 @pytest.mark.parametrize("offset, within", [(0.1, 1), (5.0, 0)])
