@@ -995,6 +995,7 @@ def test_a_new_task_cache_gets_its_own_section_with_the_same_figures(cached_rows
     assert {r["grid"] for r in rows} == {"main", "select"}
     folder = tmp_path / "new_tasks"
     folder.mkdir()
+    assert benchmark_report._new_tasks_section(folder, "none") == []  # no cache yet: no section
     (folder / "grid.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     lines = benchmark_report._new_tasks_section(folder, "none")
     text = "\n".join(lines)
