@@ -128,6 +128,23 @@ METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input
 PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
 
 
+def _main_input_norm(rows: list[dict]) -> str:
+    """The network input of a main-grid MLP-BC group: "zscore" for rows cached before rows recorded it (the default
+    then), else the recorded one; a group that mixes inputs is an error, never one averaged row."""
+    norms = {r.get("input_norm") or "zscore" for r in rows}
+    if len(norms) > 1:
+        cell = json.dumps(rows[0]["cell"], sort_keys=True)
+        raise ValueError(f"main-grid rows of {cell}, method {rows[0]['method']}, mix network inputs {sorted(norms)}; "
+                         "move the rows of one input to another cache (--cache / --out-dir)")
+    return norms.pop()
+
+
+def _mlp_bc_label(rows: list[dict], zscore_label: str, other: str) -> str:
+    """``zscore_label`` for z-scored main-grid MLP-BC rows, else ``other`` with their input in ``{norm}``."""
+    norm = _main_input_norm(rows)
+    return zscore_label if norm == "zscore" else other.format(norm=norm)
+
+
 def _group(rows: list[dict]) -> tuple[list[str], dict]:
     """The cells (as sorted JSON, in first-seen order) and the rows of each (cell, method)."""
     cells, by = [], {}
@@ -368,8 +385,10 @@ def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict],
             summary[(c, m)] = s
             seeds = ", ".join(_fmt(x) for x in s["per_seed"]) if len(s["per_seed"]) > 1 else "–"
             lam = f" (lambda {', '.join(map(_fmt_lambda, s['lamda']))})" if s["lamda"] else ""
+            label = (METHOD_LABEL[m].format(norm=default_norm) if m != "mlp_bc"
+                     else _mlp_bc_label(rs, METHOD_LABEL[m], "MLP-BC (input {norm})"))
             lines.append(
-                f"| {task} | {size} | {METHOD_LABEL[m].format(norm=default_norm)}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
+                f"| {task} | {size} | {label}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
                 f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
                 f"{_fmt(s['w001'], 3)} | {_fmt(s['w05'], 3)} | {_fmt(s['d_med'], 2)} | {_fmt(s['seconds'], 0)} |"
             )
@@ -714,7 +733,9 @@ def _select_section(sel: list[dict], main_by: dict, norm_rows: list[dict] = (), 
     for c in cells:
         task, size = _cell_name(json.loads(c))
         entries = [("nn1", "1-NN", main_by.get((c, "nn1"))), ("vinn", "VINN (k = 10)", main_by.get((c, "vinn"))),
-                   ("mlp_bc_z", "MLP-BC (old: z-scored input, last step)", main_by.get((c, "mlp_bc")))]
+                   ("mlp_bc_z", _mlp_bc_label(main_by[(c, "mlp_bc")], "MLP-BC (old: z-scored input, last step)",
+                                              "MLP-BC (main grid, input: {norm}, last step)")
+                    if main_by.get((c, "mlp_bc")) else "", main_by.get((c, "mlp_bc")))]
         entries += [(k, f"MLP-BC (input: {k.removeprefix('mlp_bc_')}, last step)", norm_by.get((c, k)))
                     for k in norm_keys]
         entries += [(m, SELECT_LABEL[m].format(norm=own_norm), by.get((c, m))) for m in SELECT_LABEL]

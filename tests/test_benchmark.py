@@ -1054,3 +1054,15 @@ def test_select_targets_count_the_misses_within_one_paired_standard_error(cached
     line = next(x for x in text.splitlines() if x.startswith("- Variant (rollout selection)"))
     assert "in **0 of 1** cells" in line and "against mlp_bc_zscore" in line
     assert f"Within one paired standard error of that baseline: {within} of the 1 miss." in line
+
+
+def test_main_grid_mlp_bc_is_labelled_by_the_input_its_rows_recorded():
+    """Rows cached before they recorded an input were z-scored (the default then); later rows say theirs."""
+    old = [{"cell": {"task": "door-expert", "num_episodes": 10}, "method": "mlp_bc"}]
+    new = [{**old[0], "input_norm": "none"}]
+    assert benchmark_report._mlp_bc_label(old, "MLP-BC (z-scored input)", "MLP-BC (input {norm})") == \
+        "MLP-BC (z-scored input)"
+    assert benchmark_report._mlp_bc_label(new, "MLP-BC (z-scored input)", "MLP-BC (input {norm})") == \
+        "MLP-BC (input none)"
+    with pytest.raises(ValueError, match=r"mix network inputs \['none', 'zscore'\].*--out-dir"):
+        benchmark_report._main_input_norm(old + new)
