@@ -243,7 +243,7 @@ def _new_tasks_section(folder: Path, default_norm: str) -> list[str]:
     if not rows:
         return []
     cells = [json.loads(c) for c in sorted({json.dumps(r["cell"], sort_keys=True) for r in rows})]
-    where = folder.relative_to(ROOT) if folder.is_relative_to(ROOT) else folder
+    where = _project_path(folder)
     commands = "; ".join(
         f"`python recipes/benchmark.py --grid main {_cell_flags(c)} --out-dir {where}`, then `python recipes/benchmark.py "
         f"--grid select --input-norm {default_norm} --val-seeds per_seed --val-episodes 10 {_cell_flags(c)} "
@@ -395,16 +395,21 @@ def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict],
     return lines, cells, by, summary
 
 
+def _project_path(path: Path) -> Path:
+    """``path`` relative to the project when it lies inside it (as the report names files), else absolute."""
+    path = Path(path).resolve()
+    return path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+
+
 def _beside(out: Path, name: str) -> str:
-    """A file written beside the report ``out``, named relative to the project when it lies inside it."""
-    path = (out.parent / name).resolve()
-    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+    """A file written beside the report ``out``, named as the report names files."""
+    return str(_project_path(out.parent / name))
 
 
 def _cache_name(args) -> str:
-    """The cache a report is rebuilt from, relative to the project when it lies inside it."""
-    cache = Path(getattr(args, "main_cache", None) or getattr(args, "cache", None) or ROOT / "benchmarks" / "results" / "grid.jsonl").resolve()
-    return str(cache.relative_to(ROOT) if cache.is_relative_to(ROOT) else cache)
+    """The cache a report is rebuilt from, named as the report names files."""
+    return str(_project_path(getattr(args, "main_cache", None) or getattr(args, "cache", None)
+                             or ROOT / "benchmarks" / "results" / "grid.jsonl"))
 
 
 def write_report(rows: list[dict], out: Path, command: str, args) -> None:
@@ -636,10 +641,10 @@ def _baseline_norm_rows(rows: list[dict]) -> list[dict]:
     return list(out.values())
 
 
-def _job_setting(row: dict, name: str) -> int:
-    """An optional integer setting of a row's job (1 when unset): the row's own field, else its job's key (rows
+def _job_setting(row: dict, name: str, unset: int | float = 1, kind: type = int):
+    """An optional setting of a row's job (``unset`` when unset): the row's own field, else its job's key (rows
     written before the field joined them)."""
-    return int(row.get(name) or json.loads(row.get("job_key") or "{}").get(name) or 1)
+    return kind(row.get(name) or json.loads(row.get("job_key") or "{}").get(name) or unset)
 
 
 def _action_horizon(row: dict) -> int:
@@ -649,7 +654,7 @@ def _action_horizon(row: dict) -> int:
 
 def _ema(row: dict) -> float:
     """The decay of the moving average of a select row's network weights (0: the weights themselves)."""
-    return float(row.get("ema") or json.loads(row.get("job_key") or "{}").get("ema") or 0.0)
+    return _job_setting(row, "ema", 0.0, float)
 
 
 def _val_rounds(row: dict) -> int:
