@@ -28,6 +28,11 @@ seeds every tenth of training and keeping the best weights (``mlp_bc_es``); the 
 that network, with lambda chosen on the same validation seeds, is ``mcnn_interp_es``. The paper's
 ``mcnn`` is trained and stopped the same way beside it (``mcnn_es``).
 
+The main, ablations and early_stop grids' MLP-BC networks (and the variants built on them) train on the input
+``--input-norm`` names (default: the recipe's ``network.input_norm``), and their job keys name it unless it is
+``zscore``, the input of every row cached before it was a setting; so a run at today's default never takes those
+z-scored rows for its own, and the report gives each input its own main-grid table.
+
 The ``norms`` grid (``--grid norms --norms none``) trains MLP-BC on the select grid's cells with each input
 normalization named (last step, eval seeds), so that the select grid's targets compare the variant with MLP-BC
 at its strongest normalization, not only at the recipe's default.
@@ -120,6 +125,7 @@ def _jobs(args) -> list[dict]:
                          f"rollout choice), not of --grid {args.grid}")
     jobs = []
     grids = ["main", "ablations", "early_stop"] if args.grid == "all" else [args.grid]
+    legacy_norm = _legacy_input_norm(args)
     for grid in grids:
         for cell in _custom_cells(args) or _cells(grid, args.quick):
             episodes = _eval_episodes(args, cell["task"])  # the ablations use --ablation-episodes instead
@@ -161,6 +167,9 @@ def _jobs(args) -> list[dict]:
             for seed in args.seeds:
                 for method in ("mlp_bc", "mcnn"):  # mlp_bc jobs also produce mcnn_interp
                     jobs.append(dict(grid=grid, cell=cell, method=method, seed=seed, episodes=episodes, overrides={}))
+    for j in jobs:
+        if j["grid"] in LEGACY_ZSCORE_GRIDS and _reads_input_norm(j["method"]):
+            j["input_norm"] = legacy_norm
     defaults = _base_cfg(args)
     unique: dict[str, dict] = {}
     for j in jobs:
@@ -186,6 +195,48 @@ def _jobs(args) -> list[dict]:
             j["aliases"] = [alias]
             unique[j["key"]] = j
     return list(unique.values())
+
+
+#: grids whose jobs ran before the network input was a setting: their networks z-scored the observation, and the
+#: keys of those rows name no input. A job of these grids names its input in the key unless it is ``zscore``.
+LEGACY_ZSCORE_GRIDS = ("main", "ablations", "early_stop")
+
+
+def _reads_input_norm(method: str) -> bool:
+    import utils
+
+    return utils.reads_input_norm(method)
+
+
+def _legacy_input_norm(args) -> str | None:
+    """The input of the main, ablations and early_stop grids' networks as their keys name it (None: z-scored)."""
+    norm = getattr(args, "input_norm", None) or _base_cfg(args)["network"]["input_norm"]
+    if norm == "auto" and args.grid in (*LEGACY_ZSCORE_GRIDS, "all"):
+        raise SystemExit(f"--input-norm auto is for the select grid; give --grid {args.grid} one normalization "
+                         "(none, zscore, zscore_clip or isotropic)")
+    return None if norm == "zscore" else norm
+
+
+def _network_input(job: dict) -> str:
+    """The input normalization a main, ablations or early_stop job's network trains on (None in the key: zscore)."""
+    return job.get("input_norm") or "zscore"
+
+
+def _done_keys(rows: list[dict]) -> set[str]:
+    """The job keys a cache holds. A row of those grids cached before its key named the input, but which recorded
+    a network input other than zscore (the recipe's default changed first), counts for the key that names it."""
+    done = set()
+    for r in rows:
+        key = r.get("job_key", r["key"])
+        done.add(key)
+        if r.get("grid") in LEGACY_ZSCORE_GRIDS and r.get("input_norm") not in (None, "zscore"):
+            try:
+                fields = json.loads(key)
+            except json.JSONDecodeError:  # a row of a job that gives several ("<job key>+interp")
+                continue
+            if isinstance(fields, dict) and "input_norm" not in fields and _reads_input_norm(fields.get("method", "")):
+                done.add(json.dumps({**fields, "input_norm": r["input_norm"]}, sort_keys=True))
+    return done
 
 
 def _get(cfg: dict, dotted: str):
@@ -388,17 +439,25 @@ def _search_record(ds) -> dict:
     return {"eval_search": ds.eval_search, "eval_search_options": dict(ds.eval_search_options)}
 
 
+def _job_cfg(job: dict) -> dict:
+    """The recipe config of a main, ablations, early_stop or norms job."""
+    cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
+    cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
+               num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
+    if _reads_input_norm(job["method"]):  # the input the key names (the paper's mcnn z-scores with its bank)
+        cfg["network"]["input_norm"] = _network_input(job)
+    for k, v in job["overrides"].items():
+        _set(cfg, k, v)
+    return cfg
+
+
 def run_job(job: dict) -> list[dict]:
     import torch
     import utils
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    cfg = _base_cfg(argparse.Namespace(steps=job["steps"]))
-    cfg.update(task=job["cell"]["task"], num_episodes=job["cell"].get("num_episodes"),
-               num_steps=job["cell"].get("num_steps"), seed=job["seed"], method=job["method"])
-    for k, v in job["overrides"].items():
-        _set(cfg, k, v)
+    cfg = _job_cfg(job)
     ds = _dataset(cfg)
     torch.manual_seed(job["seed"])
     policy, loss, bank = utils.make_policy(job["method"], ds, cfg, seed=job["seed"])
@@ -479,8 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--norms", nargs="+", default=["none"], choices=INPUT_NORMS,
                    help="norms grid: the MLP-BC input normalizations to run")
     p.add_argument("--input-norm", default=None, choices=(*INPUT_NORMS, "auto"),
-                   help="select and backbones grids: the network's input normalization (default: the recipe's "
-                        "network.input_norm)")
+                   help="the network's input normalization in the select, backbones, main, early_stop and "
+                        "ablations grids (default: the recipe's network.input_norm; auto: select grid only)")
     p.add_argument("--tasks", nargs="+", default=None,
                    help="cells for these tasks (project names or local Minari ids) instead of the grid's own")
     p.add_argument("--num-episodes", type=int, nargs="+", default=None, help="with --tasks: demo counts")
@@ -564,7 +623,7 @@ def main(argv=None) -> None:
     args.cache.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in args.cache.read_text().splitlines()] if args.cache.exists() else []
     if not args.report_only:
-        done = {r.get("job_key", r["key"]) for r in rows}
+        done = _done_keys(rows)
         todo = _share_variant_training([j for j in _jobs(args) if j["key"] not in done])
         if args.limit is not None:
             todo = todo[: args.limit]

@@ -145,6 +145,31 @@ def _mlp_bc_label(rows: list[dict], zscore_label: str, other: str) -> str:
     return zscore_label if norm == "zscore" else other.format(norm=norm)
 
 
+#: the main grid's methods with a network input: the MLP-BC network and the variant built on it
+NETWORK_INPUT_METHODS = ("mlp_bc", "mcnn_interp")
+
+
+def _main_parts(main: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The main grid's rows, one part per network input of its MLP-BC and variant rows, z-scored first (the rows
+    cached before the input was a setting). 1-NN, VINN and the paper's MCNN (which z-scores with its bank) read no
+    network input and join every part."""
+    nets = [r for r in main if r["method"] in NETWORK_INPUT_METHODS]
+    norms = sorted({r.get("input_norm") or "zscore" for r in nets}, key=lambda n: (n != "zscore", n))
+    if len(norms) <= 1:
+        return [(norms[0] if norms else "zscore", main)]
+    shared = [r for r in main if r["method"] not in NETWORK_INPUT_METHODS]
+    return [(n, shared + [r for r in nets if (r.get("input_norm") or "zscore") == n]) for n in norms]
+
+
+def _main_label(method: str, rows: list[dict], default_norm: str) -> str:
+    """A main-grid row's label; the MLP-BC and variant rows say their network input unless it is z-scored."""
+    if method == "mlp_bc":
+        return _mlp_bc_label(rows, METHOD_LABEL[method], "MLP-BC (input {norm})")
+    if method == "mcnn_interp":
+        return _mlp_bc_label(rows, METHOD_LABEL[method], "MCNN-interp (variant, input {norm})")
+    return METHOD_LABEL[method].format(norm=default_norm)
+
+
 def _group(rows: list[dict]) -> tuple[list[str], dict]:
     """The cells (as sorted JSON, in first-seen order) and the rows of each (cell, method)."""
     cells, by = [], {}
@@ -256,8 +281,12 @@ def _new_tasks_section(folder: Path, default_norm: str) -> list[str]:
              f"`{where / 'grid.jsonl'}`, not in the main cache, so the targets above never count them.", ""]
     main = [r for r in rows if r["grid"] == "main"]
     rerun = f"python recipes/benchmark.py --grid main {_cell_flags(cells[0])} --out-dir {where}"
-    main_lines, _, by, _ = _main_section(main, rows, cells, default_norm, rerun=rerun)
-    body = main_lines + [""]
+    body, by = [], None
+    for norm, part in _main_parts(main):
+        main_lines, _, part_by, _ = _main_section(part, rows, cells, default_norm, rerun=rerun,
+                                                  title="Main grid" if by is None else f"Main grid (network input {norm})")
+        body += main_lines + [""]
+        by = part_by if by is None else by
     for group, members in _select_groups([r for r in rows if r["grid"] == "select"], default_norm):
         body += _select_section(members, by, [], default=group[0] == default_norm, planned_cells=cells)
     return lines + [("#" + line) if line.startswith("#") else line for line in body]
@@ -355,7 +384,8 @@ def _peer_section(path: Path, default_norm: str | None = None) -> list[str]:
 
 
 def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict], default_norm: str,
-                  rerun: str = "python recipes/benchmark.py --grid main --workers 2") -> tuple[list[str], list, dict, dict]:
+                  rerun: str = "python recipes/benchmark.py --grid main --workers 2",
+                  title: str = "Main grid") -> tuple[list[str], list, dict, dict]:
     """The main grid's table: its lines, cells, rows by (cell, method) and per-(cell, method) statistics."""
     lines = []
     cells, by = _group(main)
@@ -367,7 +397,7 @@ def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict],
     complete = [c for c in planned if all((c, m) in by for m in ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp"))
                 and len(by[(c, "mcnn")]) >= 3 and len(by[(c, "mlp_bc")]) >= 3]
     missing = [" ".join(_cell_name(json.loads(c))) for c in planned if c not in complete]
-    lines += ["## Main grid", "",
+    lines += [f"## {title}", "",
               f"Cells complete (every method, 3 training seeds): **{len(complete)} of {len(planned)}**."
               + (f" Not yet run or partial: {', '.join(missing)}. `{rerun}` "
                  "continues from the cache." if missing else ""), "",
@@ -385,8 +415,7 @@ def _main_section(main: list[dict], rows: list[dict], planned_cells: list[dict],
             summary[(c, m)] = s
             seeds = ", ".join(_fmt(x) for x in s["per_seed"]) if len(s["per_seed"]) > 1 else "–"
             lam = f" (lambda {', '.join(map(_fmt_lambda, s['lamda']))})" if s["lamda"] else ""
-            label = (METHOD_LABEL[m].format(norm=default_norm) if m != "mlp_bc"
-                     else _mlp_bc_label(rs, METHOD_LABEL[m], "MLP-BC (input {norm})"))
+            label = _main_label(m, rs, default_norm)
             lines.append(
                 f"| {task} | {size} | {label}{lam} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {seeds} | "
                 f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_train'], 3)} | {_fmt(s['w_eval'], 4)} | "
@@ -434,9 +463,19 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              f"- Job time in the cache (sum over jobs, in worker-minutes; divide by the workers for wall time): {_job_minutes(rows)}.",
              ""]
     default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
-    main_lines, cells, by, summary = _main_section(main, rows, _planned_cells("main", args, rows), default_norm)
+    # the main grid's MLP-BC and variant rows, one table per network input; the first (the z-scored rows cached
+    # before the input was a setting, if any) is the one the later sections compare with
+    (_, primary), *others = _main_parts(main)
+    main_lines, cells, by, summary = _main_section(primary, rows, _planned_cells("main", args, rows), default_norm)
     lines += main_lines
     lines += ["", *_targets(cells, summary, by), ""]
+    for norm, part in others:
+        part_lines, part_cells, part_by, part_summary = _main_section(
+            part, rows, _planned_cells("main", args, rows), default_norm, title=f"Main grid (network input {norm})",
+            rerun=f"python recipes/benchmark.py --grid main --input-norm {norm} --workers 2")
+        lines += part_lines
+        lines += ["", *_targets(part_cells, part_summary, part_by, title=f"Targets, measured (network input {norm})"),
+                  ""]
     sel_rows = [r for r in rows if r["grid"] == "select"]
     norm_rows = _baseline_norm_rows(rows)
     for group, members in _select_groups(sel_rows, default_norm):
@@ -452,7 +491,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     es = [r for r in rows if r["grid"] == "early_stop"]
     if es:
         lines += _early_stop_section(es, summary, by)
-    curves = [r for r in main if r.get("history")]
+    curves = [r for _, part in _main_parts(main) for r in part if r.get("history")]
+    curves = list({id(r): r for r in curves}.values())  # the rows every part shares, once
     if curves:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
         lines += ["## Learning curves (training seed 0, 10 validation episodes per point)", "",
@@ -464,7 +504,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         for r in curves:
             t, sz = _cell_name(r["cell"])
             at = {h["step"]: h["normalized_mean"] for h in r["history"]}
-            lines.append(f"| {t} | {sz} | {METHOD_LABEL[r['method']]} | " + " | ".join(_fmt(at.get(x)) for x in steps) + " |")
+            lines.append(f"| {t} | {sz} | {_main_label(r['method'], [r], default_norm)} | "
+                         + " | ".join(_fmt(at.get(x)) for x in steps) + " |")
         lines.append("")
     abl = [r for r in rows if r["grid"] == "ablations"]
     if abl:
@@ -489,13 +530,13 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")
     if bb:
-        lines += _backbone_sections(bb, main, norm_rows)
+        lines += _backbone_sections(bb, primary, norm_rows)
     if project:
         lines += _rerun_section(main, bb)
         lines += _online_section(ROOT / "benchmarks" / "results" / "online_grid" / "grid.jsonl")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
-    _plots(cells, summary, main, out.parent)
+    _plots(cells, summary, primary, out.parent)
     log.info("wrote %s", out)
 
 
@@ -908,8 +949,8 @@ def _race_against_one_round(by: dict, cells: list[str]) -> list[str]:
             "the same networks and eval seeds; paired difference raced - first round): " + "; ".join(out) + "."]
 
 
-def _targets(cells, summary, by) -> list[str]:
-    lines = ["## Targets, measured", ""]
+def _targets(cells, summary, by, title: str = "Targets, measured") -> list[str]:
+    lines = [f"## {title}", ""]
     def get(c, m):
         return summary.get((c, m), {}).get("mean")
     rows = [(c, json.loads(c)) for c in cells if get(c, "mcnn") is not None and get(c, "mlp_bc") is not None]
@@ -1086,6 +1127,8 @@ def _plots(cells, summary, main, folder: Path) -> None:
         t = json.loads(c)["task"]
         if t not in tasks and t != "door-human":
             tasks.append(t)
+    _, by = _group(main)
+    labels = {m: _main_label(m, rs, "") for (_, m), rs in by.items() if m in NETWORK_INPUT_METHODS}
     if tasks:
         fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
         for ax, t in zip(axes[0], tasks, strict=False):
@@ -1101,7 +1144,7 @@ def _plots(cells, summary, main, folder: Path) -> None:
                 if xs:
                     order = np.argsort(xs)
                     ax.errorbar(np.asarray(xs)[order], np.asarray(ys)[order], yerr=np.asarray(es)[order],
-                                marker="o", capsize=3, label=METHOD_LABEL[m])
+                                marker="o", capsize=3, label=labels.get(m, METHOD_LABEL[m]))
             ax.set_xscale("log")
             sizes = sorted({json.loads(c).get("num_episodes") or json.loads(c).get("num_steps") for c in cells
                             if json.loads(c)["task"] == t})
@@ -1121,7 +1164,7 @@ def _plots(cells, summary, main, folder: Path) -> None:
             t, s = _cell_name(r["cell"])
             h = r["history"]
             ax.plot([x["step"] for x in h], [x["normalized_mean"] for x in h], marker=".",
-                    label=f"{METHOD_LABEL[r['method']]} {t} {s}")
+                    label=f"{_main_label(r['method'], [r], '')} {t} {s}")
         ax.set_xlabel("gradient step")
         ax.set_ylabel("normalized score (10 validation episodes)")
         ax.legend(fontsize=5, ncol=2)
@@ -1541,7 +1584,7 @@ def _backbones_section(bb: list[dict], main: list[dict], title_suffix: str = "",
                       key=lambda r: r["seed"])
         mlp = [(f"MLP-BC (input {same[0]['input_norm']}, last step; norms/select grid)", same)
                ] if same else []
-        mlp += [(f"{METHOD_LABEL[m]} (main grid)",
+        mlp += [(f"{_main_label(m, main_by[(c, m)], '')} (main grid)" if (c, m) in main_by else "",
                  sorted(main_by.get((c, m), []), key=lambda r: r["seed"])) for m in ("mlp_bc", "mcnn", "mcnn_interp")]
         for label, rs in mlp:
             if rs:

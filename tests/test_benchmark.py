@@ -1066,3 +1066,66 @@ def test_main_grid_mlp_bc_is_labelled_by_the_input_its_rows_recorded():
         "MLP-BC (input none)"
     with pytest.raises(ValueError, match=r"mix network inputs \['none', 'zscore'\].*--out-dir"):
         benchmark_report._main_input_norm(old + new)
+
+
+def test_main_grid_jobs_name_their_network_input_in_the_key():
+    """A main-grid MLP-BC job at today's default (none) is not taken for the z-scored rows cached before."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "main", "--tasks", "door-expert", "--num-episodes", "10", "--seeds", "0"]
+    default = {j["method"]: j for j in benchmark._jobs(parse(cell))}
+    zscore = {j["method"]: j for j in benchmark._jobs(parse([*cell, "--input-norm", "zscore"]))}
+    assert set(default) == set(zscore) == {"nn1", "vinn", "mlp_bc", "mcnn"}
+    assert json.loads(default["mlp_bc"]["key"])["input_norm"] == "none"
+    assert "input_norm" not in json.loads(zscore["mlp_bc"]["key"])  # the keys of the z-scored rows stay valid
+    for method in ("nn1", "vinn", "mcnn"):  # no network input (the paper's mcnn z-scores with its bank): one key
+        assert default[method]["key"] == zscore[method]["key"]
+    assert benchmark._job_cfg(default["mlp_bc"])["network"]["input_norm"] == "none"
+    assert benchmark._job_cfg(zscore["mlp_bc"])["network"]["input_norm"] == "zscore"
+    es = benchmark._jobs(parse(["--grid", "early_stop", "--tasks", "door-expert", "--num-episodes", "10",
+                                "--seeds", "0", "--input-norm", "isotropic"]))
+    assert {json.loads(j["key"]).get("input_norm") for j in es} == {"isotropic", None}  # mlp_bc, mcnn
+    with pytest.raises(SystemExit, match="--input-norm auto is for the select grid"):
+        benchmark._jobs(parse([*cell, "--input-norm", "auto"]))
+
+
+def test_a_row_that_recorded_its_input_counts_for_the_key_that_names_it():
+    """Rows cached before the key named the input: one that recorded `none` is done for the `none` job only."""
+    parse = benchmark.build_parser().parse_args
+    cell = ["--grid", "main", "--tasks", "door-expert", "--num-episodes", "10", "--seeds", "0"]
+    none_job = next(j for j in benchmark._jobs(parse(cell)) if j["method"] == "mlp_bc")
+    z_job = next(j for j in benchmark._jobs(parse([*cell, "--input-norm", "zscore"])) if j["method"] == "mlp_bc")
+    old_key = z_job["key"]  # the key such a row was cached under
+    recorded_none = [{"grid": "main", "key": old_key, "input_norm": "none"},
+                     {"grid": "main", "key": old_key + "+interp", "input_norm": "none"}]
+    assert none_job["key"] in benchmark._done_keys(recorded_none)
+    recorded_nothing = [{"grid": "main", "key": old_key}]  # z-scored, the default then
+    assert none_job["key"] not in benchmark._done_keys(recorded_nothing)
+    assert z_job["key"] in benchmark._done_keys(recorded_nothing)
+
+
+def test_main_grid_rows_of_two_network_inputs_get_a_table_each(cached_rows, tmp_path):
+    """A `--grid main` run at today's input beside the z-scored rows: its own table and targets, never averaged."""
+    cell = {"task": "door-expert", "num_episodes": 10}
+    main = [r for r in cached_rows if r["grid"] == "main"]
+    mine = [r for r in main if r["cell"] == cell and r["method"] in ("mlp_bc", "mcnn_interp")]
+    assert len(mine) == 6
+    def moved(r):
+        eps = [x + 7.0 for x in r["normalized_per_episode"]]
+        return {**r, "input_norm": "none", "key": r["key"] + "+none", "normalized_per_episode": eps,
+                "normalized_mean": float(np.mean(eps))}
+    new = [moved(r) for r in mine]
+    parts = benchmark_report._main_parts(main + new)
+    assert [n for n, _ in parts] == ["zscore", "none"]
+    assert [r for r in parts[1][1] if r["method"] in ("mlp_bc", "mcnn_interp")] == new
+    assert {r["method"] for r in parts[1][1]} == {"nn1", "vinn", "mcnn", "mlp_bc", "mcnn_interp"}
+    out = tmp_path / "results.md"
+    benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
+    text = out.read_text()
+    assert "## Main grid (network input none)" in text and "## Targets, measured (network input none)" in text
+    old = np.concatenate([r["normalized_per_episode"] for r in mine if r["method"] == "mlp_bc"])
+    moved_bc = np.concatenate([r["normalized_per_episode"] for r in new if r["method"] == "mlp_bc"])
+    first = next(x for x in text.splitlines() if x.startswith("| door-expert | 10 demos | MLP-BC (z-scored input) |"))
+    second = next(x for x in text.splitlines() if x.startswith("| door-expert | 10 demos | MLP-BC (input none) |"))
+    assert float(re.search(r"\| ([-\d.]+) ± ", first).group(1)) == pytest.approx(old.mean(), abs=0.051)
+    assert float(re.search(r"\| ([-\d.]+) ± ", second).group(1)) == pytest.approx(moved_bc.mean(), abs=0.051)
+    assert "| door-expert | 10 demos | MCNN-interp (variant, input none)" in text
