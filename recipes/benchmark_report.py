@@ -149,15 +149,15 @@ def _mlp_bc_label(rows: list[dict], zscore_label: str, other: str) -> str:
 NETWORK_INPUT_METHODS = ("mlp_bc", "mcnn_interp")
 
 
-def _main_parts(main: list[dict]) -> list[tuple[str, list[dict]]]:
-    """The main grid's rows, one part per network input of its MLP-BC and variant rows, z-scored first (the rows
-    cached before the input was a setting). 1-NN, VINN and the paper's MCNN (which z-scores with its bank) read no
-    network input and join every part."""
-    nets = [r for r in main if r["method"] in NETWORK_INPUT_METHODS]
+def _main_parts(main: list[dict], methods: tuple[str, ...] = NETWORK_INPUT_METHODS) -> list[tuple[str, list[dict]]]:
+    """The main (or early_stop) grid's rows, one part per network input of its ``methods`` rows (MLP-BC and the
+    variant built on it), z-scored first (the rows cached before the input was a setting). The other rows (1-NN,
+    VINN, the paper's MCNN, which z-scores with its bank) read no network input and join every part."""
+    nets = [r for r in main if r["method"] in methods]
     norms = sorted({r.get("input_norm") or "zscore" for r in nets}, key=lambda n: (n != "zscore", n))
     if len(norms) <= 1:
         return [(norms[0] if norms else "zscore", main)]
-    shared = [r for r in main if r["method"] not in NETWORK_INPUT_METHODS]
+    shared = [r for r in main if r["method"] not in methods]
     return [(n, shared + [r for r in nets if (r.get("input_norm") or "zscore") == n]) for n in norms]
 
 
@@ -465,10 +465,11 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     default_norm = _base_cfg(argparse.Namespace(steps=10_000))["network"]["input_norm"]
     # the main grid's MLP-BC and variant rows, one table per network input; the first (the z-scored rows cached
     # before the input was a setting, if any) is the one the later sections compare with
-    (_, primary), *others = _main_parts(main)
+    (primary_norm, primary), *others = _main_parts(main)
     main_lines, cells, by, summary = _main_section(primary, rows, _planned_cells("main", args, rows), default_norm)
     lines += main_lines
     lines += ["", *_targets(cells, summary, by), ""]
+    main_of = {primary_norm: (by, summary)}  # the main-grid rows and statistics of each network input
     for norm, part in others:
         part_lines, part_cells, part_by, part_summary = _main_section(
             part, rows, _planned_cells("main", args, rows), default_norm, title=f"Main grid (network input {norm})",
@@ -476,6 +477,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         lines += part_lines
         lines += ["", *_targets(part_cells, part_summary, part_by, title=f"Targets, measured (network input {norm})"),
                   ""]
+        main_of[norm] = (part_by, part_summary)
     sel_rows = [r for r in rows if r["grid"] == "select"]
     norm_rows = _baseline_norm_rows(rows)
     for group, members in _select_groups(sel_rows, default_norm):
@@ -489,8 +491,13 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         lines += _peer_section(PEER_CACHE, default_norm)
         lines += _variant_1m_section(ROOT / "benchmarks" / "results" / "variant_1m.json", rows)
     es = [r for r in rows if r["grid"] == "early_stop"]
-    if es:
-        lines += _early_stop_section(es, summary, by)
+    # the early_stop grid's MLP-BC and variant rows beside the main grid's of the same network input (the summary of
+    # the first gains its rows: the plots draw them)
+    es_parts = _main_parts(es, ("mlp_bc_es", "mcnn_interp_es")) if es else []
+    for i, (norm, part) in enumerate(es_parts):
+        part_by, part_summary = main_of.get(norm) or (
+            by, {k: v for k, v in summary.items() if k[1] not in NETWORK_INPUT_METHODS})  # no main rows of that input
+        lines += _early_stop_section(part, part_summary, part_by, title=None if i == 0 else f"network input {norm}")
     curves = [r for _, part in _main_parts(main) for r in part if r.get("history")]
     curves = list({id(r): r for r in curves}.values())  # the rows every part shares, once
     if curves:
@@ -1012,8 +1019,10 @@ def _summary_cell(summary: dict, c: str, m: str, extra: str | None = None) -> st
     return out
 
 
-def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = None) -> list[str]:
-    """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``)."""
+def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = None,
+                        title: str | None = None) -> list[str]:
+    """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``);
+    ``title``: what sets these rows apart, in the heading."""
     by: dict = {}
     for r in es:
         by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
@@ -1024,7 +1033,7 @@ def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = No
             cells.append(c)
     for key, rs in by.items():
         summary[key] = _stats(rs)
-    lines = ["## The variant with an early-stopped network", "",
+    lines = ["## The variant with an early-stopped network" + (f" ({title})" if title else ""), "",
              "Grid `early_stop` (`python recipes/benchmark.py --grid early_stop --workers 2`): MLP-BC trained again with",
              "the same seeds and steps, scored on the validation seeds every tenth of training; the best weights are kept",
              "(`MLP-BC, early-stopped`), and the variant is built on that network with lambda chosen on the same",
@@ -1065,7 +1074,8 @@ def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = No
             lines.append(f"- Early stopping alone (MLP-BC, early-stopped − MLP-BC): mean {np.mean(diffs):+.1f} points over "
                          f"{len(bc)} cells ({', '.join(f'{d:+.1f}' for d in diffs)}).")
         lines.append("")
-    lines += _paper_mcnn_early_stop(cells, by, summary, main_by or {})
+    if title is None:  # the paper's MCNN reads no network input: its table comes once, under the first section
+        lines += _paper_mcnn_early_stop(cells, by, summary, main_by or {})
     return lines
 
 

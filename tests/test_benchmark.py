@@ -1129,3 +1129,30 @@ def test_main_grid_rows_of_two_network_inputs_get_a_table_each(cached_rows, tmp_
     assert float(re.search(r"\| ([-\d.]+) ± ", first).group(1)) == pytest.approx(old.mean(), abs=0.051)
     assert float(re.search(r"\| ([-\d.]+) ± ", second).group(1)) == pytest.approx(moved_bc.mean(), abs=0.051)
     assert "| door-expert | 10 demos | MCNN-interp (variant, input none)" in text
+
+
+def test_early_stop_rows_of_another_input_get_their_own_section(cached_rows, tmp_path):
+    """An `--grid early_stop` run at today's input is never averaged with the z-scored early-stopped rows."""
+    cell = {"task": "door-expert", "num_episodes": 10}
+    mine = [r for r in cached_rows if r["grid"] == "early_stop" and r["cell"] == cell
+            and r["method"] in ("mlp_bc_es", "mcnn_interp_es")]
+    if not mine:
+        pytest.skip("no early_stop rows for door-expert 10 in the cache")
+    new = [{**r, "input_norm": "none", "key": r["key"] + "+none",
+            "normalized_per_episode": [x - 20.0 for x in r["normalized_per_episode"]],
+            "normalized_mean": r["normalized_mean"] - 20.0} for r in mine]
+    parts = benchmark_report._main_parts([r for r in cached_rows if r["grid"] == "early_stop"] + new,
+                                         ("mlp_bc_es", "mcnn_interp_es"))
+    assert [n for n, _ in parts] == ["zscore", "none"]
+    out = tmp_path / "results.md"
+    benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
+    text = out.read_text()
+    first, second = text.split("## The variant with an early-stopped network (network input none)", 1)
+    def es_mean(section):
+        line = next(x for x in section.split("## The variant with an early-stopped network", 1)[-1].splitlines()
+                    if x.startswith("| door-expert | 10 demos |"))
+        return float(line.split(" | ")[5].split(" ± ")[0])  # the MLP-BC, early-stopped column
+    old = np.concatenate([r["normalized_per_episode"] for r in mine if r["method"] == "mlp_bc_es"])
+    assert es_mean(first) == pytest.approx(old.mean(), abs=0.051)
+    assert es_mean("## The variant with an early-stopped network" + second) == pytest.approx(old.mean() - 20, abs=0.051)
+    assert second.count("### The paper's MCNN, early-stopped") == 0  # shown once, under the first section
