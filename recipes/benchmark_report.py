@@ -161,6 +161,15 @@ def _main_parts(main: list[dict], methods: tuple[str, ...] = NETWORK_INPUT_METHO
     return [(n, shared + [r for r in nets if (r.get("input_norm") or "zscore") == n]) for n in norms]
 
 
+def _key_input(row: dict) -> str | None:
+    """The network input a row's job key names (None: z-scored, or no network input)."""
+    try:
+        fields = json.loads(row.get("job_key", row["key"]))
+    except json.JSONDecodeError:
+        return None
+    return fields.get("input_norm") if isinstance(fields, dict) else None
+
+
 def _main_label(method: str, rows: list[dict], default_norm: str) -> str:
     """A main-grid row's label; the MLP-BC and variant rows say their network input unless it is z-scored."""
     if method == "mlp_bc":
@@ -527,12 +536,13 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
                 tables.append(r["table"])
         for t in tables:
             lines += [f"### {t}", "", "| setting | score ± se | per-seed means | success | w eval | eval w>0.01 |", "|---|---|---|---|---|---|"]
-            labels = []
+            labels = []  # a setting's rows of another network input (named in their key) are a row of their own
             for r in abl:
-                if r["table"] == t and r["label"] not in labels:
-                    labels.append(r["label"])
-            for lab in labels:
-                s = _stats([r for r in abl if r["table"] == t and r["label"] == lab])
+                if r["table"] == t and (r["label"], _key_input(r)) not in labels:
+                    labels.append((r["label"], _key_input(r)))
+            for lab, norm in labels:
+                s = _stats([r for r in abl if r["table"] == t and (r["label"], _key_input(r)) == (lab, norm)])
+                lab = lab if norm is None else f"{lab} (network input {norm})"
                 lines.append(f"| {lab} | {_fmt(s['mean'])} ± {_fmt(s['se'])} | {', '.join(_fmt(x) for x in s['per_seed'])} | "
                              f"{_fmt(100 * s['success'], 0)}% | {_fmt(s['w_eval'], 4)} | {_fmt(s['w001'], 3)} |")
             lines.append("")

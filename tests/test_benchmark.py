@@ -1156,3 +1156,23 @@ def test_early_stop_rows_of_another_input_get_their_own_section(cached_rows, tmp
     assert es_mean(first) == pytest.approx(old.mean(), abs=0.051)
     assert es_mean("## The variant with an early-stopped network" + second) == pytest.approx(old.mean() - 20, abs=0.051)
     assert second.count("### The paper's MCNN, early-stopped") == 0  # shown once, under the first section
+
+
+def test_ablation_rows_of_another_input_are_a_row_of_their_own(cached_rows, tmp_path):
+    abl = [r for r in cached_rows if r["grid"] == "ablations" and r["method"] == "mlp_bc_oversample"
+           and r["label"] == "k=1"]
+    if not abl:
+        pytest.skip("no oversampling ablation rows in the cache")
+    parse = benchmark.build_parser().parse_args
+    job = next(j for j in benchmark._jobs(parse(["--grid", "ablations", "--seeds", "0"]))
+               if j["method"] == "mlp_bc_oversample")
+    assert json.loads(job["key"])["input_norm"] == "none"  # today's default, named in the key
+    new = [{**r, "key": job["key"], "input_norm": "none", "normalized_per_episode": [0.0, 0.0],
+            "normalized_mean": 0.0} for r in abl[:1]]
+    out = tmp_path / "results.md"
+    benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
+    lines = out.read_text().splitlines()
+    old = np.concatenate([r["normalized_per_episode"] for r in abl])
+    line = next(x for x in lines if x.startswith("| k=1 |"))
+    assert float(line.split(" | ")[1].split(" ± ")[0]) == pytest.approx(old.mean(), abs=0.051)
+    assert any(x.startswith("| k=1 (network input none) | 0.0 ± ") for x in lines)
