@@ -152,13 +152,19 @@ NETWORK_INPUT_METHODS = ("mlp_bc", "mcnn_interp")
 def _main_parts(main: list[dict], methods: tuple[str, ...] = NETWORK_INPUT_METHODS) -> list[tuple[str, list[dict]]]:
     """The main (or early_stop) grid's rows, one part per network input of its ``methods`` rows (MLP-BC and the
     variant built on it), z-scored first (the rows cached before the input was a setting). The other rows (1-NN,
-    VINN, the paper's MCNN, which z-scores with its bank) read no network input and join every part."""
+    VINN, the paper's MCNN, which z-scores with its bank) read no network input and join every part that has
+    network rows of their cell."""
     nets = [r for r in main if r["method"] in methods]
     norms = sorted({r.get("input_norm") or "zscore" for r in nets}, key=lambda n: (n != "zscore", n))
     if len(norms) <= 1:
         return [(norms[0] if norms else "zscore", main)]
-    shared = [r for r in main if r["method"] not in methods]
-    return [(n, shared + [r for r in nets if (r.get("input_norm") or "zscore") == n]) for n in norms]
+    parts = []
+    for n in norms:
+        own = [r for r in nets if (r.get("input_norm") or "zscore") == n]
+        cells = {json.dumps(r["cell"], sort_keys=True) for r in own}
+        parts.append((n, [r for r in main if r["method"] not in methods
+                          and json.dumps(r["cell"], sort_keys=True) in cells] + own))
+    return parts
 
 
 def _key_input(row: dict) -> str | None:
