@@ -31,7 +31,9 @@ def test_report_values_match_the_cached_episodes(cached_rows, tmp_path):
     benchmark_report.write_report(cached_rows, out, "python recipes/benchmark.py --report-only", None)
     text = out.read_text()
     assert (tmp_path / "results_scores.png").stat().st_size > 0
-    main = [r for r in cached_rows if r["grid"] == "main"]
+    # the first main-grid table: the z-scored MLP-BC and variant rows (cached before the input was named), the rest
+    main = [r for r in cached_rows if r["grid"] == "main"
+            and (r["method"] not in ("mlp_bc", "mcnn_interp") or r.get("input_norm") in (None, "zscore"))]
     same = [r for r in main if r["method"] == "mlp_bc" and r["cell"] == {"task": "door-expert", "num_episodes": 5}]
     assert same
     scores = np.concatenate([r["normalized_per_episode"] for r in same])
@@ -143,7 +145,7 @@ def test_select_targets_count_mlp_bc_at_its_strongest_normalization(cached_rows)
     sel = [r for r in cached_rows if r["grid"] == "select" and r["cell"] == de10]
     if not sel:
         pytest.skip("no select rows for door-expert 10 demos in the cache")
-    main_by = benchmark_report._group([r for r in cached_rows if r["grid"] == "main"])[1]
+    main_by = benchmark_report._group(benchmark_report._main_parts([r for r in cached_rows if r["grid"] == "main"])[0][1])[1]
     variant = [r for r in sel if r["method"] == "mcnn_interp_rollout"]
     # a baseline 1000 points above every variant episode, with the input normalization "none"
     strong = [{**r, "grid": "norms", "method": "mlp_bc", "input_norm": "none",
@@ -780,7 +782,8 @@ def test_a_backbone_cell_rerun_at_more_episodes_shows_each_rows_count_and_cuts_t
     hundred = [{**r, "episodes": 100, "normalized_per_episode": r["normalized_per_episode"][:50] * 2}
                for r in bb if r["method"] == "mcnn_diffusion"]
     main = [r for r in map(json.loads, (cache / "grid.jsonl").read_text().splitlines())
-            if r.get("grid") == "main" and r["cell"] == fifty[0]["cell"] and r["method"] == "mlp_bc"]
+            if r.get("grid") == "main" and r["cell"] == fifty[0]["cell"] and r["method"] == "mlp_bc"
+            and r.get("input_norm") in (None, "zscore")]  # the z-scored rows (the report's first main-grid table)
     assert len(main) == 3 and all(len(r["normalized_per_episode"]) == 100 for r in main)
     lines = benchmark_report._backbones_section(fifty + hundred, main)
     row = lambda label: next(x for x in lines if x.startswith(f"| door-expert | 10 demos | {label} |")).split(" | ")  # noqa: E731
@@ -1043,7 +1046,7 @@ def test_select_targets_count_the_misses_within_one_paired_standard_error(cached
            and not any(r.get(k) for k in ("val_rounds", "action_horizon", "ema"))]
     if not sel:
         pytest.skip("no select rows for pointmaze-medium 10k in the cache")
-    main_by = benchmark_report._group([r for r in cached_rows if r["grid"] == "main"])[1]
+    main_by = benchmark_report._group(benchmark_report._main_parts([r for r in cached_rows if r["grid"] == "main"])[0][1])[1]
     variant = [r for r in sel if r["method"] == "mcnn_interp_rollout"]
     assert len(variant) == 3
     def shifted(r):
@@ -1107,28 +1110,32 @@ def test_main_grid_rows_of_two_network_inputs_get_a_table_each(cached_rows, tmp_
     """A `--grid main` run at today's input beside the z-scored rows: its own table and targets, never averaged."""
     cell = {"task": "door-expert", "num_episodes": 10}
     main = [r for r in cached_rows if r["grid"] == "main"]
-    mine = [r for r in main if r["cell"] == cell and r["method"] in ("mlp_bc", "mcnn_interp")]
+    mine = [r for r in main if r["cell"] == cell and r["method"] in ("mlp_bc", "mcnn_interp")
+            and r.get("input_norm") in (None, "zscore")]
     assert len(mine) == 6
     def moved(r):
         eps = [x + 7.0 for x in r["normalized_per_episode"]]
-        return {**r, "input_norm": "none", "key": r["key"] + "+none", "normalized_per_episode": eps,
+        return {**r, "input_norm": "isotropic", "key": r["key"] + "+isotropic", "normalized_per_episode": eps,
                 "normalized_mean": float(np.mean(eps))}
     new = [moved(r) for r in mine]
     parts = benchmark_report._main_parts(main + new)
-    assert [n for n, _ in parts] == ["zscore", "none"]
-    assert [r for r in parts[1][1] if r["method"] in ("mlp_bc", "mcnn_interp")] == new
-    assert {r["method"] for r in parts[1][1]} == {"nn1", "vinn", "mcnn", "mlp_bc", "mcnn_interp"}
+    names = [n for n, _ in parts]
+    assert names[0] == "zscore" and "isotropic" in names  # z-scored first (the rows the later sections compare with)
+    iso = dict(parts)["isotropic"]
+    assert [r for r in iso if r["method"] in ("mlp_bc", "mcnn_interp")] == new
+    assert {r["method"] for r in iso} == {"nn1", "vinn", "mcnn", "mlp_bc", "mcnn_interp"}
+    assert {json.dumps(r["cell"]) for r in iso} == {json.dumps(cell)}  # only the cells it has network rows of
     out = tmp_path / "results.md"
     benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
     text = out.read_text()
-    assert "## Main grid (network input none)" in text and "## Targets, measured (network input none)" in text
+    assert "## Main grid (network input isotropic)" in text and "## Targets, measured (network input isotropic)" in text
     old = np.concatenate([r["normalized_per_episode"] for r in mine if r["method"] == "mlp_bc"])
     moved_bc = np.concatenate([r["normalized_per_episode"] for r in new if r["method"] == "mlp_bc"])
     first = next(x for x in text.splitlines() if x.startswith("| door-expert | 10 demos | MLP-BC (z-scored input) |"))
-    second = next(x for x in text.splitlines() if x.startswith("| door-expert | 10 demos | MLP-BC (input none) |"))
+    second = next(x for x in text.splitlines() if x.startswith("| door-expert | 10 demos | MLP-BC (input isotropic) |"))
     assert float(re.search(r"\| ([-\d.]+) ± ", first).group(1)) == pytest.approx(old.mean(), abs=0.051)
     assert float(re.search(r"\| ([-\d.]+) ± ", second).group(1)) == pytest.approx(moved_bc.mean(), abs=0.051)
-    assert "| door-expert | 10 demos | MCNN-interp (variant, input none)" in text
+    assert "| door-expert | 10 demos | MCNN-interp (variant, input isotropic)" in text
 
 
 def test_early_stop_rows_of_another_input_get_their_own_section(cached_rows, tmp_path):
