@@ -128,10 +128,15 @@ METHOD_LABEL = {"nn1": "1-NN", "vinn": "VINN", "mlp_bc": "MLP-BC (z-scored input
 PLOT_METHODS = ("mcnn", "mlp_bc", "nn1", "vinn", "mcnn_interp", "mcnn_interp_es")
 
 
+def _row_input(row: dict) -> str:
+    """The network input a main, early_stop or ablations row recorded ("zscore" for rows cached before they did)."""
+    return row.get("input_norm") or "zscore"
+
+
 def _main_input_norm(rows: list[dict]) -> str:
     """The network input of a main-grid MLP-BC group: "zscore" for rows cached before rows recorded it (the default
     then), else the recorded one; a group that mixes inputs is an error, never one averaged row."""
-    norms = {r.get("input_norm") or "zscore" for r in rows}
+    norms = {_row_input(r) for r in rows}
     if len(norms) > 1:
         cell = json.dumps(rows[0]["cell"], sort_keys=True)
         raise ValueError(f"main-grid rows of {cell}, method {rows[0]['method']}, mix network inputs {sorted(norms)}; "
@@ -155,12 +160,12 @@ def _main_parts(main: list[dict], methods: tuple[str, ...] = NETWORK_INPUT_METHO
     VINN, the paper's MCNN, which z-scores with its bank) read no network input and join every part that has
     network rows of their cell."""
     nets = [r for r in main if r["method"] in methods]
-    norms = sorted({r.get("input_norm") or "zscore" for r in nets}, key=lambda n: (n != "zscore", n))
+    norms = sorted({_row_input(r) for r in nets}, key=lambda n: (n != "zscore", n))
     if len(norms) <= 1:
         return [(norms[0] if norms else "zscore", main)]
     parts = []
     for n in norms:
-        own = [r for r in nets if (r.get("input_norm") or "zscore") == n]
+        own = [r for r in nets if _row_input(r) == n]
         cells = {json.dumps(r["cell"], sort_keys=True) for r in own}
         parts.append((n, [r for r in main if r["method"] not in methods
                           and json.dumps(r["cell"], sort_keys=True) in cells] + own))
@@ -296,12 +301,13 @@ def _new_tasks_section(folder: Path, default_norm: str) -> list[str]:
              f"`{where / 'grid.jsonl'}`, not in the main cache, so the targets above never count them.", ""]
     main = [r for r in rows if r["grid"] == "main"]
     rerun = f"python recipes/benchmark.py --grid main {_cell_flags(cells[0])} --out-dir {where}"
-    body, by = [], None
+    body, first_by = [], []  # the select tables compare with the first main-grid table (z-scored, if any)
     for norm, part in _main_parts(main):
         main_lines, _, part_by, _ = _main_section(part, rows, cells, default_norm, rerun=rerun,
-                                                  title="Main grid" if by is None else f"Main grid (network input {norm})")
+                                                  title="Main grid" if not body else f"Main grid (network input {norm})")
         body += main_lines + [""]
-        by = part_by if by is None else by
+        first_by.append(part_by)
+    by = first_by[0]
     for group, members in _select_groups([r for r in rows if r["grid"] == "select"], default_norm):
         body += _select_section(members, by, [], default=group[0] == default_norm, planned_cells=cells)
     return lines + [("#" + line) if line.startswith("#") else line for line in body]
@@ -513,8 +519,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
         part_by, part_summary = main_of.get(norm) or (
             by, {k: v for k, v in summary.items() if k[1] not in NETWORK_INPUT_METHODS})  # no main rows of that input
         lines += _early_stop_section(part, part_summary, part_by, title=None if i == 0 else f"network input {norm}")
-    curves = [r for _, part in _main_parts(main) for r in part if r.get("history")]
-    curves = list({id(r): r for r in curves}.values())  # the rows every part shares, once
+    curves = [r for r in main if r.get("history")]  # each labelled by its own network input
     if curves:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
         lines += ["## Learning curves (training seed 0, 10 validation episodes per point)", "",
