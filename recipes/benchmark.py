@@ -75,6 +75,24 @@ from benchmark_report import write_report
 log = logging.getLogger("benchmark")
 
 
+def _machine() -> dict:
+    """The CPU and torch build a row was computed with. A 10k-step training is chaotic: the same code, seed and
+    data on another CPU (other rounding in its BLAS and vector kernels) gives another network and another score,
+    so every row written from 2026-12-24 on records where it ran."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:  # not Linux: the platform's own name
+        pass
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+            "cores": os.cpu_count()}
+
+
 def _ablation_configs() -> list[tuple[str, str, dict]]:
     """(table, label, overrides of the mcnn config)."""
     out = []
@@ -632,9 +650,10 @@ def main(argv=None) -> None:
         from tqdm.auto import tqdm
 
         ctx = mp.get_context("fork")
+        machine = _machine()
         with ctx.Pool(args.workers) if args.workers > 1 else _Serial() as pool, open(args.cache, "a") as f:
             for new in tqdm(pool.imap_unordered(_run, todo), total=len(todo), desc="jobs"):
-                new = [{**r, "table": t, "label": lab} for r in new
+                new = [{**r, "table": t, "label": lab, "machine": machine} for r in new
                        for t, lab in (r.pop("aliases", None) or [(r.get("table"), r.get("label"))])]
                 for r in new:
                     f.write(json.dumps(r) + "\n")

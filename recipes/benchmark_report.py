@@ -54,6 +54,18 @@ def _versions() -> str:
     return f"Python {platform.python_version()}, " + ", ".join(vs)
 
 
+def _machines(rows: list[dict]) -> str:
+    """How many rows each recorded CPU computed (rows written before 2026-12-24 did not record one)."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        m = r.get("machine")
+        name = f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']})" if m else "not recorded"
+        counts[name] = counts.get(name, 0) + 1
+    return ("; ".join(f"{n}: {c} row{'' if c == 1 else 's'}" for n, c in sorted(counts.items(), key=lambda kv: -kv[1]))
+            + ". The same code, seed and data give other per-seed scores on another CPU (its rounding differs); "
+              "see docs/analysis.md, twenty-seventh session.")
+
+
 def _stats(rows: list[dict]) -> dict:
     scores = [s for r in rows for s in (r["normalized_per_episode"] or [])]
     per_seed = [r["normalized_mean"] for r in rows]
@@ -472,6 +484,7 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
              "- Commands that fill the cache: `python recipes/benchmark.py --grid main --workers 2` (main grid) and",
              "  `python recipes/benchmark.py --grid ablations --workers 2` (ablations); each skips the jobs already cached.",
              f"- This report was written by: `{command}`", f"- Versions: {_versions()}",
+             f"- Machines: {_machines(rows + bb)}",
              f"- Generated: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
              f"- Gradient steps per trained run: {sorted({r['steps'] for r in rows})} (Adam 3e-4, batch 256, 256-256 MLP)",
              f"- Eval episode seeds start at {EVAL_SEED} (the same for every method of a cell); the variant's lambda is",

@@ -1183,3 +1183,33 @@ def test_ablation_rows_of_another_input_are_a_row_of_their_own(cached_rows, tmp_
     line = next(x for x in lines if x.startswith("| k=1 |"))
     assert float(line.split(" | ")[1].split(" ± ")[0]) == pytest.approx(old.mean(), abs=0.051)
     assert any(x.startswith("| k=1 (network input none) | 0.0 ± ") for x in lines)
+
+
+def test_every_row_the_runner_writes_records_the_machine_it_ran_on(tmp_path, monkeypatch):
+    """The runner's write loop stamps each new row (a job may give several) with the CPU and torch build; rows
+    already in the cache are left as they are, and the report counts the rows of each machine."""
+    old = {"key": "old", "grid": "norms", "method": "mlp_bc"}
+    cache = tmp_path / "grid.jsonl"
+    cache.write_text(json.dumps(old) + "\n")
+    job = {"key": "new", "grid": "norms"}
+    monkeypatch.setattr(benchmark, "_jobs", lambda args: [job])
+    monkeypatch.setattr(benchmark, "_prebuild", lambda todo: None)
+    monkeypatch.setattr(benchmark, "_run", lambda j: [{"key": j["key"], "grid": "norms", "method": m, "seed": 0,
+                                                      "cell": {"task": "door-expert", "num_episodes": 10},
+                                                      "normalized_mean": 1.0, "seconds": 0.0}
+                                                     for m in ("mlp_bc", "mcnn_interp")])
+    reports = []
+    monkeypatch.setattr(benchmark, "write_report", lambda rows, out, command, args: reports.append(rows))
+    benchmark.main(["--grid", "norms", "--cache", str(cache), "--out", str(tmp_path / "r.md")])
+    written = [json.loads(line) for line in cache.read_text().splitlines()]
+    assert written[0] == old and [r["method"] for r in written[1:]] == ["mlp_bc", "mcnn_interp"]
+    import torch
+
+    for r in written[1:]:
+        assert r["machine"]["cpu"] and r["machine"]["cores"] >= 1
+        assert r["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        assert r["machine"]["torch"] == torch.__version__
+    assert reports and all(r in reports[0] for r in written)  # the report reads them (and the project's cache)
+    text = benchmark_report._machines(written)
+    m = written[1]["machine"]
+    assert text.startswith(f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']}): 2 rows; not recorded: 1 row.")
