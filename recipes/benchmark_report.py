@@ -531,7 +531,8 @@ def write_report(rows: list[dict], out: Path, command: str, args) -> None:
     for i, (norm, part) in enumerate(es_parts):
         part_by, part_summary = main_of.get(norm) or (
             by, {k: v for k, v in summary.items() if k[1] not in NETWORK_INPUT_METHODS})  # no main rows of that input
-        lines += _early_stop_section(part, part_summary, part_by, title=None if i == 0 else f"network input {norm}")
+        lines += _early_stop_section(part, part_summary, part_by, title=None if i == 0 else f"network input {norm}",
+                                     planned=_planned_cells("early_stop", args, rows))
     curves = [r for r in main if r.get("history")]  # each labelled by its own network input
     if curves:
         steps = sorted({h["step"] for r in curves for h in r["history"]})
@@ -1053,10 +1054,24 @@ def _summary_cell(summary: dict, c: str, m: str, extra: str | None = None) -> st
     return out
 
 
+def _es_cells_done(es: list[dict], planned: list[dict] | None) -> list[str]:
+    """How many of the grid's cells hold the early-stopped variant for 3 training seeds, naming the others."""
+    if not planned:
+        return []
+    seeds: dict = {}
+    for r in es:
+        if r["method"] == "mcnn_interp_es":
+            seeds.setdefault(json.dumps(r["cell"], sort_keys=True), set()).add(r["seed"])
+    missing = [" ".join(_cell_name(c)) for c in planned if len(seeds.get(json.dumps(c, sort_keys=True), ())) < 3]
+    done = f"Cells done (3 training seeds): **{len(planned) - len(missing)} of {len(planned)}**."
+    return [done + (f" Not run or partial: {', '.join(missing)} (`--grid early_stop` continues from the cache)."
+                    if missing else ""), ""]
+
+
 def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = None,
-                        title: str | None = None) -> list[str]:
+                        title: str | None = None, planned: list[dict] | None = None) -> list[str]:
     """The early-stopped variant next to the main-grid rows of the same cells (adds its rows to ``summary``);
-    ``title``: what sets these rows apart, in the heading."""
+    ``title``: what sets these rows apart, in the heading; ``planned``: the grid's cells, to count those done."""
     by: dict = {}
     for r in es:
         by.setdefault((json.dumps(r["cell"], sort_keys=True), r["method"]), []).append(r)
@@ -1073,6 +1088,7 @@ def _early_stop_section(es: list[dict], summary: dict, main_by: dict | None = No
              "(`MLP-BC, early-stopped`), and the variant is built on that network with lambda chosen on the same",
              "validation seeds. Eval seeds are the main grid's, so every column is paired. The other columns are the",
              "main grid's rows.", "",
+             *_es_cells_done(es, planned),
              "| task | data | 1-NN | VINN | MLP-BC | MLP-BC, early-stopped (best steps) | MCNN-interp | MCNN-interp, early-stopped (lambda) | success |",
              "|---|---|---|---|---|---|---|---|---|"]
 

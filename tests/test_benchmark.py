@@ -1142,19 +1142,20 @@ def test_early_stop_rows_of_another_input_get_their_own_section(cached_rows, tmp
     """An `--grid early_stop` run at today's input is never averaged with the z-scored early-stopped rows."""
     cell = {"task": "door-expert", "num_episodes": 10}
     mine = [r for r in cached_rows if r["grid"] == "early_stop" and r["cell"] == cell
-            and r["method"] in ("mlp_bc_es", "mcnn_interp_es")]
+            and r["method"] in ("mlp_bc_es", "mcnn_interp_es") and r.get("input_norm") in (None, "zscore")]
     if not mine:
         pytest.skip("no early_stop rows for door-expert 10 in the cache")
-    new = [{**r, "input_norm": "none", "key": r["key"] + "+none",
+    # an input the cache holds no early_stop rows of (its `none` rows are real and have their own section)
+    new = [{**r, "input_norm": "isotropic", "key": r["key"] + "+isotropic",
             "normalized_per_episode": [x - 20.0 for x in r["normalized_per_episode"]],
             "normalized_mean": r["normalized_mean"] - 20.0} for r in mine]
     parts = benchmark_report._main_parts([r for r in cached_rows if r["grid"] == "early_stop"] + new,
                                          ("mlp_bc_es", "mcnn_interp_es"))
-    assert [n for n, _ in parts] == ["zscore", "none"]
+    assert [n for n, _ in parts][0] == "zscore" and "isotropic" in [n for n, _ in parts]
     out = tmp_path / "results.md"
     benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
     text = out.read_text()
-    first, second = text.split("## The variant with an early-stopped network (network input none)", 1)
+    first, second = text.split("## The variant with an early-stopped network (network input isotropic)", 1)
     def es_mean(section):
         line = next(x for x in section.split("## The variant with an early-stopped network", 1)[-1].splitlines()
                     if x.startswith("| door-expert | 10 demos |"))
@@ -1213,3 +1214,16 @@ def test_every_row_the_runner_writes_records_the_machine_it_ran_on(tmp_path, mon
     text = benchmark_report._machines(written)
     m = written[1]["machine"]
     assert text.startswith(f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']}): 2 rows; not recorded: 1 row.")
+
+
+def test_early_stop_section_counts_the_cells_done_and_names_the_rest():
+    """A cell counts once its early-stopped variant holds 3 training seeds; the others are named, in grid order."""
+    planned = [{"task": "door-expert", "num_episodes": n} for n in (5, 10, 25)]
+    es = [{"cell": planned[0], "method": "mcnn_interp_es", "seed": s} for s in (0, 1, 2)]
+    es += [{"cell": planned[1], "method": "mcnn_interp_es", "seed": s} for s in (0, 1)]
+    es += [{"cell": planned[1], "method": "mlp_bc_es", "seed": 2}]  # another method's seed does not count
+    line = benchmark_report._es_cells_done(es, planned)[0]
+    assert line.startswith("Cells done (3 training seeds): **1 of 3**.")
+    assert "Not run or partial: door-expert 10 demos, door-expert 25 demos" in line
+    assert benchmark_report._es_cells_done(es[:3], planned[:1]) == ["Cells done (3 training seeds): **1 of 1**.", ""]
+    assert benchmark_report._es_cells_done(es, None) == []
