@@ -313,13 +313,13 @@ def _new_tasks_section(folder: Path, default_norm: str) -> list[str]:
              f"`{where / 'grid.jsonl'}`, not in the main cache, so the targets above never count them.", ""]
     main = [r for r in rows if r["grid"] == "main"]
     rerun = f"python recipes/benchmark.py --grid main {_cell_flags(cells[0])} --out-dir {where}"
-    body, first_by = [], []  # the select tables compare with the first main-grid table (z-scored, if any)
-    for norm, part in _main_parts(main):
+    body, by = [], {}
+    for i, (norm, part) in enumerate(_main_parts(main)):
         main_lines, _, part_by, _ = _main_section(part, rows, cells, default_norm, rerun=rerun,
-                                                  title="Main grid" if not body else f"Main grid (network input {norm})")
+                                                  title="Main grid" if i == 0 else f"Main grid (network input {norm})")
         body += main_lines + [""]
-        first_by.append(part_by)
-    by = first_by[0]
+        if i == 0:  # the select tables compare with the first main-grid table (z-scored, if any)
+            by = part_by
     for group, members in _select_groups([r for r in rows if r["grid"] == "select"], default_norm):
         body += _select_section(members, by, [], default=group[0] == default_norm, planned_cells=cells)
     return lines + [("#" + line) if line.startswith("#") else line for line in body]
