@@ -75,6 +75,9 @@ from benchmark_report import write_report
 log = logging.getLogger("benchmark")
 
 
+ROUNDING_ENV = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY")  # torch's CPU wheel: MKL and ATen
+
+
 def _machine() -> dict:
     """The CPU and torch build a row was computed with. A 10k-step training is chaotic: the same code, seed and
     data on another CPU (other rounding in its BLAS and vector kernels) gives another network and another score,
@@ -89,8 +92,13 @@ def _machine() -> dict:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:  # not Linux: the platform's own name
         pass
-    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
-            "cores": os.cpu_count()}
+    out = {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+           "cores": os.cpu_count()}
+    # the variables that change the kernels' rounding on one CPU (docs/analysis.md, twenty-seventh session)
+    env = {k: os.environ[k] for k in ROUNDING_ENV if os.environ.get(k)}
+    if env:
+        out["rounding_env"] = env
+    return out
 
 
 def _ablation_configs() -> list[tuple[str, str, dict]]:

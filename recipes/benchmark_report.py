@@ -59,7 +59,8 @@ def _machines(rows: list[dict]) -> str:
     counts: dict[str, int] = {}
     for r in rows:
         m = r.get("machine")
-        name = f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']})" if m else "not recorded"
+        env = "".join(f", {k}={v}" for k, v in sorted((m or {}).get("rounding_env", {}).items()))
+        name = f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']}{env})" if m else "not recorded"
         counts[name] = counts.get(name, 0) + 1
     return ("; ".join(f"{n}: {c} row{'' if c == 1 else 's'}" for n, c in sorted(counts.items(), key=lambda kv: -kv[1]))
             + ". The same code, seed and data give other per-seed scores on another CPU (its rounding differs); "

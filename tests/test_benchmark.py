@@ -1216,6 +1216,23 @@ def test_every_row_the_runner_writes_records_the_machine_it_ran_on(tmp_path, mon
     assert text.startswith(f"{m['cpu']} ({m['cpu_capability']}, torch {m['torch']}): 2 rows; not recorded: 1 row.")
 
 
+def test_the_machine_records_the_variables_that_change_its_rounding(monkeypatch):
+    """MKL_CBWR and friends give another network on the same CPU: a row run under one names it, and the report
+    counts its rows apart from the same CPU's default rounding."""
+    for k in benchmark.ROUNDING_ENV:
+        monkeypatch.delenv(k, raising=False)
+    plain = benchmark._machine()
+    assert "rounding_env" not in plain
+    monkeypatch.setenv("MKL_CBWR", "COMPATIBLE")
+    monkeypatch.setenv("MKL_ENABLE_INSTRUCTIONS", "")  # set but empty: the default, not recorded
+    cbwr = benchmark._machine()
+    assert cbwr["rounding_env"] == {"MKL_CBWR": "COMPATIBLE"}
+    assert {k: v for k, v in cbwr.items() if k != "rounding_env"} == plain
+    text = benchmark_report._machines([{"machine": cbwr}, {"machine": plain}, {"machine": plain}])
+    name = f"{plain['cpu']} ({plain['cpu_capability']}, torch {plain['torch']}"
+    assert text.startswith(f"{name}): 2 rows; {name}, MKL_CBWR=COMPATIBLE): 1 row.")
+
+
 def test_early_stop_section_counts_the_cells_done_and_names_the_rest():
     """A cell counts once its early-stopped variant holds 3 training seeds; the others are named, in grid order."""
     planned = [{"task": "door-expert", "num_episodes": n} for n in (5, 10, 25)]
