@@ -1167,15 +1167,18 @@ def test_early_stop_rows_of_another_input_get_their_own_section(cached_rows, tmp
 
 
 def test_ablation_rows_of_another_input_are_a_row_of_their_own(cached_rows, tmp_path):
+    """Rows of another input (here isotropic, which no ablation row of the cache holds) are a row of their own; the
+    z-scored rows keep theirs."""
     abl = [r for r in cached_rows if r["grid"] == "ablations" and r["method"] == "mlp_bc_oversample"
-           and r["label"] == "k=1"]
+           and r["label"] == "k=1" and r.get("input_norm") in (None, "zscore")]
     if not abl:
         pytest.skip("no oversampling ablation rows in the cache")
+    assert not any(r.get("input_norm") == "isotropic" for r in cached_rows if r["grid"] == "ablations")
     parse = benchmark.build_parser().parse_args
-    job = next(j for j in benchmark._jobs(parse(["--grid", "ablations", "--seeds", "0"]))
+    job = next(j for j in benchmark._jobs(parse(["--grid", "ablations", "--seeds", "0", "--input-norm", "isotropic"]))
                if j["method"] == "mlp_bc_oversample")
-    assert json.loads(job["key"])["input_norm"] == "none"  # today's default, named in the key
-    new = [{**r, "key": job["key"], "input_norm": "none", "normalized_per_episode": [0.0, 0.0],
+    assert json.loads(job["key"])["input_norm"] == "isotropic"  # another input than z-scoring, named in the key
+    new = [{**r, "key": job["key"], "input_norm": "isotropic", "normalized_per_episode": [0.0, 0.0],
             "normalized_mean": 0.0} for r in abl[:1]]
     out = tmp_path / "results.md"
     benchmark_report.write_report(cached_rows + new, out, "python recipes/benchmark.py --report-only", None)
@@ -1183,7 +1186,7 @@ def test_ablation_rows_of_another_input_are_a_row_of_their_own(cached_rows, tmp_
     old = np.concatenate([r["normalized_per_episode"] for r in abl])
     line = next(x for x in lines if x.startswith("| k=1 |"))
     assert float(line.split(" | ")[1].split(" ± ")[0]) == pytest.approx(old.mean(), abs=0.051)
-    assert any(x.startswith("| k=1 (network input none) | 0.0 ± ") for x in lines)
+    assert any(x.startswith("| k=1 (network input isotropic) | 0.0 ± ") for x in lines)
 
 
 def test_every_row_the_runner_writes_records_the_machine_it_ran_on(tmp_path, monkeypatch):
