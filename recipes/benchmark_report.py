@@ -64,7 +64,7 @@ def _machines(rows: list[dict]) -> str:
         counts[name] = counts.get(name, 0) + 1
     return ("; ".join(f"{n}: {c} row{'' if c == 1 else 's'}" for n, c in sorted(counts.items(), key=lambda kv: -kv[1]))
             + ". The same code, seed and data give other per-seed scores on another CPU (its rounding differs); "
-              "see docs/analysis.md, twenty-seventh session.")
+              "see docs/analysis.md, twenty-seventh and twenty-eighth sessions.")
 
 
 def _stats(rows: list[dict]) -> dict:

@@ -1192,6 +1192,8 @@ def test_ablation_rows_of_another_input_are_a_row_of_their_own(cached_rows, tmp_
 def test_every_row_the_runner_writes_records_the_machine_it_ran_on(tmp_path, monkeypatch):
     """The runner's write loop stamps each new row (a job may give several) with the CPU and torch build; rows
     already in the cache are left as they are, and the report counts the rows of each machine."""
+    for k in benchmark.ROUNDING_ENV:  # a shell that forces a kernel would add it to the name below
+        monkeypatch.delenv(k, raising=False)
     old = {"key": "old", "grid": "norms", "method": "mlp_bc"}
     cache = tmp_path / "grid.jsonl"
     cache.write_text(json.dumps(old) + "\n")
